@@ -1,0 +1,80 @@
+# The CenterSnap course. Quick start (see README.md):
+#   make lab    set everything up if needed, then open JupyterLab on notebooks/
+#   make test   set everything up if needed, then run the unit tests and every notebook in fast mode
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.csnap-setup
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libtcmalloc-minimal4
+TCMALLOC := $(firstword $(wildcard /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib/libtcmalloc_minimal.so.4))
+# the fast allocator (measured: ~2x faster auto-encoder steps) and headless EGL rendering
+RUN := env PYOPENGL_PLATFORM=egl $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
+FAST := CSNAP_FAST=1 MPLBACKEND=Agg
+PORT ?= 8888
+
+.PHONY: setup system-packages lab test unit notebooks course weights bench lint clean-data
+
+setup: system-packages $(STAMP)
+
+system-packages:
+	@missing=""; for p in $(APT_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
+	  else \
+	    echo "Missing Debian packages for headless rendering and the fast allocator:$$missing"; \
+	    echo "Install them with:  sudo apt-get install -y$$missing   and run make again."; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): environment.txt pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r environment.txt
+	$(PY) -m pip install -q --no-deps -e .
+	$(PY) -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (CenterSnap course)" >/dev/null
+	@touch $(STAMP)
+	@echo "set-up complete: $(VENV)"
+
+lab: setup
+	$(RUN) $(VENV)/bin/jupyter lab --notebook-dir=notebooks --ip=127.0.0.1 --port=$(PORT) --no-browser \
+	  $(if $(filter 0,$(shell id -u)),--allow-root)
+
+# unit tests, then tiny data + weights once, then every notebook, two at a time
+test: setup
+	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 tests
+	$(FAST) $(RUN) $(PY) -m csnap_lib.train --preset tiny
+	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 notebooks
+
+unit: setup
+	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 tests
+
+notebooks: setup
+	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 notebooks
+
+# execute every notebook in place in course mode, top to bottom, in order (outputs are committed)
+course: setup
+	@for nb in notebooks/[0-9][0-9]_*.ipynb; do \
+	  echo "== $$nb"; \
+	  MPLBACKEND=module://matplotlib_inline.backend_inline $(RUN) $(VENV)/bin/jupyter nbconvert --to notebook \
+	    --execute --inplace --ExecutePreprocessor.timeout=7200 "$$nb" || exit 1; \
+	done
+
+# generate the course data and train (or load) the auto-encoder and the CenterSnap network
+weights: setup
+	$(RUN) $(PY) -m csnap_lib.train --preset course
+
+bench: setup
+	@mkdir -p results
+	$(RUN) $(PY) -m csnap_lib.bench --json results/bench.json
+	$(RUN) $(PY) -m pytest -q -m slow tests
+
+lint: setup
+	$(VENV)/bin/ruff check csnap_lib tests
+
+clean-data:
+	rm -rf data_small/tiny data_small/course data_small/paper data_small/weights data_small/cache

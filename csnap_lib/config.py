@@ -1,0 +1,186 @@
+"""Named configuration presets for the whole course (introduced in ``00_welcome``).
+
+Nobody hand-edits twenty numbers in a notebook cell: a notebook picks a preset by name::
+
+    from csnap_lib.config import preset
+    cfg = preset("course")          # or preset() to honour CSNAP_FAST
+
+Three presets exist:
+
+* ``tiny``   -- CI and smoke runs (160x120, a few dozen scenes, seconds of training).
+* ``course`` -- teaching on a 2-core laptop CPU (320x240, a few thousand scenes, minutes).
+* ``paper``  -- the paper's 640x480 resolution, meant for a GPU.
+
+``CSNAP_FAST=1`` (set by ``make test``) makes :func:`preset` with no argument return ``tiny``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+
+PRESET_NAMES = ("tiny", "course", "paper")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Image size of the rendered RGB-D frames (width x height, pixels)."""
+
+    width: int = 320
+    height: int = 240
+
+
+@dataclass(frozen=True)
+class ShapeConfig:
+    """How many procedural instances per category each split of the shape bank holds."""
+
+    n_train: int = 200  # instances per category used for training (auto-encoder and scenes)
+    n_val: int = 20
+    n_test: int = 20  # novel instances, only seen in test scenes
+    n_points: int = 2048  # canonical surface sample per instance (auto-encoder ground truth)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Scene counts per split and what a scene contains."""
+
+    n_train: int = 3000
+    n_val: int = 200
+    n_test: int = 300
+    min_objects: int = 2
+    max_objects: int = 6
+    p_distractor: float = 0.5  # probability that a scene also holds one distractor (class 0)
+    seed_train: int = 0
+    seed_val: int = 1
+    seed_test: int = 2
+
+
+@dataclass(frozen=True)
+class AEConfig:
+    """The PointNet shape auto-encoder (notebook 04)."""
+
+    latent_dim: int = 128
+    n_in_points: int = 1024  # random subset of the 2048-point ground truth fed to the encoder
+    n_out_points: int = 1024  # decoder output (the official code outputs 2048)
+    batch_size: int = 32
+    lr: float = 1e-3
+    steps: int = 900
+    jitter: float = 0.01  # std of the per-point jitter augmentation (unit-diagonal units)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """The CenterSnap network and its training (notebooks 05-07)."""
+
+    stem_channels: int = 32  # C_s of each RGB / depth stem (paper III-A)
+    fpn_channels: int = 64
+    head_channels: int = 64
+    output_stride: int = 8  # R in the paper
+    batch_size: int = 8
+    lr: float = 1e-3
+    warmup_steps: int = 200
+    epochs: int = 12
+    patience: int = 4  # early stopping on the validation loss
+    num_workers: int = 2
+    heatmap_sigma_scale: float = 0.25  # sigma (px) = this x projected object diameter (px)
+    mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value
+    peak_threshold: float = 0.3  # inference: heatmap peaks above this value
+    lambda_heat: float = 100.0  # paper weights (Sec. III-E)
+    lambda_o3d: float = 1.0
+    lambda_depth: float = 1.0
+    lambda_sem: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    """One preset: every number the course needs, grouped by topic."""
+
+    name: str
+    render: RenderConfig = field(default_factory=RenderConfig)
+    shapes: ShapeConfig = field(default_factory=ShapeConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    ae: AEConfig = field(default_factory=AEConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(height, width)`` of the rendered images."""
+        return (self.render.height, self.render.width)
+
+    def to_dict(self) -> dict:
+        """A JSON-serialisable dictionary of every field."""
+        return dataclasses.asdict(self)
+
+    def fingerprint(self, *sections: str) -> str:
+        """A short hash of the named sections (all when none given), used to key cached weights."""
+        d = self.to_dict()
+        picked = {k: d[k] for k in (sections or d.keys())}
+        blob = json.dumps(picked, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:10]
+
+    def replace(self, **sections) -> "Config":
+        """A copy with whole sections or single fields replaced.
+
+        ``cfg.replace(ae={"steps": 10})`` changes one field of one section.
+        """
+        new = {}
+        for key, value in sections.items():
+            if key not in {f.name for f in dataclasses.fields(self)}:
+                raise ValueError(f"Config has no section {key!r}; expected one of "
+                                 f"{[f.name for f in dataclasses.fields(self)]}")
+            current = getattr(self, key)
+            if isinstance(value, dict):
+                value = dataclasses.replace(current, **value)
+            new[key] = value
+        return dataclasses.replace(self, **new)
+
+
+def _tiny() -> Config:
+    return Config(
+        name="tiny",
+        render=RenderConfig(width=160, height=120),
+        shapes=ShapeConfig(n_train=8, n_val=2, n_test=3),
+        data=DataConfig(n_train=48, n_val=8, n_test=8),
+        ae=AEConfig(steps=60, batch_size=16, n_in_points=512, n_out_points=512),
+        net=NetConfig(batch_size=4, epochs=2, warmup_steps=5, num_workers=0, patience=2),
+    )
+
+
+def _course() -> Config:
+    return Config(name="course")
+
+
+def _paper() -> Config:
+    return Config(
+        name="paper",
+        render=RenderConfig(width=640, height=480),
+        shapes=ShapeConfig(n_train=400, n_val=40, n_test=40),
+        data=DataConfig(n_train=20000, n_val=500, n_test=1000),
+        ae=AEConfig(steps=5000, batch_size=64, n_out_points=2048),
+        net=NetConfig(batch_size=16, epochs=40, warmup_steps=500, patience=6, num_workers=6),
+    )
+
+
+_PRESETS = {"tiny": _tiny, "course": _course, "paper": _paper}
+
+
+def fast_mode() -> bool:
+    """True when ``CSNAP_FAST=1`` is set (the test command sets it)."""
+    return os.environ.get("CSNAP_FAST", "0").strip() in ("1", "true", "True", "yes")
+
+
+def preset(name: str | None = None) -> Config:
+    """Return a named preset (see the module docstring); ``None`` means ``tiny`` in fast mode else ``course``.
+
+    Introduced in ``00_welcome``.
+    """
+    if name is None:
+        name = "tiny" if fast_mode() else "course"
+    if name not in _PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {PRESET_NAMES}")
+    return _PRESETS[name]()

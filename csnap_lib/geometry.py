@@ -1,0 +1,316 @@
+"""Cameras, frames and rotations: the conventions of the whole course, named once (notebook ``01``).
+
+Conventions used everywhere in ``csnap_lib``:
+
+* **Camera**: OpenCV pinhole. x right, y down, z forward (into the scene). Pixel ``(u, v)`` is column
+  ``u``, row ``v``; integer coordinates are pixel *centres*.
+* **Units**: metres. Depth images are ``float32`` metres with ``0`` meaning "no measurement".
+* **Intrinsics** ``K`` (3x3): ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``. The course camera follows the
+  NOCS CAMERA camera (fx = fy = 577.5, cx = 319.5, cy = 239.5 at 640x480), scaled to any resolution.
+* **Poses**: 4x4 ``T_cam_obj`` maps object coordinates to camera coordinates (rotation + translation).
+* **Canonical objects** (NOCS style): centred on their bounding box, unit bounding-box diagonal, y up.
+* **Metric scale** ``s`` = bounding-box diagonal in metres, so a canonical point ``p`` lands at
+  ``p_cam = R @ (s * p) + t``. The NOCS evaluation folds ``s`` into the rotation block: ``sRT``.
+* **Classes** (NOCS order): 0 distractor/background, 1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug.
+  Bottle, bowl and can are symmetric about their y axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CLASS_NAMES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
+CATEGORY_NAMES = CLASS_NAMES[1:]
+SYMMETRIC_CLASS_IDS = (1, 2, 4)  # bottle, bowl, can
+MUG_CLASS_ID = 6
+
+NOCS_CAMERA = {"width": 640, "height": 480, "fx": 577.5, "fy": 577.5, "cx": 319.5, "cy": 239.5}
+
+
+# --------------------------------------------------------------------------------------------- checks
+def _as_array(x, name: str, shape_tail: tuple, dtype=np.float64) -> np.ndarray:
+    """Convert to an array and check its trailing shape and finiteness; raise a clear ValueError."""
+    a = np.asarray(x)
+    if a.ndim < len(shape_tail) or tuple(a.shape[a.ndim - len(shape_tail):]) != shape_tail:
+        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, shape_tail))}), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{name}: expected a numeric array, got dtype {a.dtype}")
+    a = a.astype(dtype, copy=False)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+# ----------------------------------------------------------------------------------------- intrinsics
+def intrinsics(width: int, height: int) -> np.ndarray:
+    """The course camera ``K`` (3x3, float64) at ``width x height``: NOCS CAMERA scaled (notebook 01).
+
+    Scaling keeps the pixel-centre convention: a pixel edge at 0 maps to 0, so
+    ``c' = (c + 0.5) * ratio - 0.5``. At 640x480 this is exactly fx = fy = 577.5, cx = 319.5, cy = 239.5.
+    """
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"intrinsics: width and height must be positive, got {width}x{height}")
+    sx = width / NOCS_CAMERA["width"]
+    sy = height / NOCS_CAMERA["height"]
+    return scale_intrinsics_xy(_k_from(NOCS_CAMERA), sx, sy)
+
+
+def _k_from(c: dict) -> np.ndarray:
+    return np.array([[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
+
+
+def scale_intrinsics_xy(K, sx: float, sy: float) -> np.ndarray:
+    """``K`` for an image resized by ``sx`` horizontally and ``sy`` vertically (pixel-centre convention)."""
+    K = _as_array(K, "K", (3, 3))
+    out = K.copy()
+    out[0, 0] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+# ------------------------------------------------------------------------------ projection and back
+def project(points, K) -> np.ndarray:
+    """Project camera-frame points (N, 3) to pixel coordinates (N, 2) ``(u, v)`` (notebook 01).
+
+    Points must be in front of the camera (z > 0).
+    """
+    p = _as_array(points, "points", (3,))
+    K = _as_array(K, "K", (3, 3))
+    z = p[..., 2]
+    if np.any(z <= 0):
+        raise ValueError(f"project: {int(np.sum(z <= 0))} point(s) have z <= 0 (behind the camera)")
+    uv = p @ K.T  # (..., 3)
+    return uv[..., :2] / uv[..., 2:3]
+
+
+def backproject_pixels(uv, depth_values, K) -> np.ndarray:
+    """Lift pixels ``(u, v)`` (N, 2) with depths (N,) in metres to camera-frame points (N, 3)."""
+    uv = _as_array(uv, "uv", (2,))
+    z = np.asarray(depth_values, dtype=np.float64)
+    K = _as_array(K, "K", (3, 3))
+    x = (uv[..., 0] - K[0, 2]) / K[0, 0] * z
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def depth_to_points(depth, K, mask=None, return_pixels: bool = False):
+    """Back-project a depth image (H, W) in metres to a camera-frame point cloud (N, 3) (notebook 01).
+
+    Pixels with depth 0 (missing) or NaN are skipped; ``mask`` (H, W) bool keeps only those pixels.
+    With ``return_pixels=True`` also returns the ``(v, u)`` index arrays of the kept pixels.
+    """
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"depth_to_points: expected depth of shape (H, W), got {d.shape}")
+    if not np.issubdtype(d.dtype, np.floating):
+        raise ValueError(f"depth_to_points: expected float depth in metres, got dtype {d.dtype}")
+    valid = np.isfinite(d) & (d > 0)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != d.shape:
+            raise ValueError(f"depth_to_points: mask shape {mask.shape} != depth shape {d.shape}")
+        valid &= mask
+    v, u = np.nonzero(valid)
+    pts = backproject_pixels(np.stack([u, v], -1).astype(np.float64), d[v, u], K)
+    return (pts, (v, u)) if return_pixels else pts
+
+
+# ------------------------------------------------------------------------------------- rigid / Sim(3)
+def rot_x(a: float) -> np.ndarray:
+    """Rotation by angle ``a`` (radians) about x."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=np.float64)
+
+
+def rot_y(a: float) -> np.ndarray:
+    """Rotation by angle ``a`` (radians) about y (the canonical up / symmetry axis)."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float64)
+
+
+def rot_z(a: float) -> np.ndarray:
+    """Rotation by angle ``a`` (radians) about z."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation (from a random unit quaternion)."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def make_pose(R, t) -> np.ndarray:
+    """A 4x4 rigid transform from rotation (3, 3) and translation (3,)."""
+    R = _as_array(R, "R", (3, 3))
+    t = _as_array(t, "t", (3,))
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def sim3(R, t, s: float) -> np.ndarray:
+    """The 4x4 similarity ``[[s R, t], [0, 1]]``: NOCS's ``sRT`` (canonical -> camera, notebook 01)."""
+    if not np.isfinite(s) or s <= 0:
+        raise ValueError(f"sim3: scale must be a positive finite number, got {s}")
+    T = make_pose(R, t)
+    T[:3, :3] *= s
+    return T
+
+
+def sim3_decompose(T) -> tuple[np.ndarray, np.ndarray, float]:
+    """Split a similarity ``sRT`` (4x4) into ``(R, t, s)`` with ``s = cbrt(det(sR))``."""
+    T = _as_array(T, "T", (4, 4))
+    sR = T[:3, :3]
+    det = np.linalg.det(sR)
+    if det <= 0:
+        raise ValueError(f"sim3_decompose: the 3x3 block has det {det:.3g} <= 0 (not a similarity)")
+    s = float(np.cbrt(det))
+    return sR / s, T[:3, 3].copy(), s
+
+
+def sim3_inverse(T) -> np.ndarray:
+    """Inverse of a 4x4 similarity (or rigid) transform, computed in closed form."""
+    R, t, s = sim3_decompose(T)
+    inv = np.eye(4)
+    inv[:3, :3] = R.T / s
+    inv[:3, 3] = -(R.T @ t) / s
+    return inv
+
+
+def compose(*Ts) -> np.ndarray:
+    """Product ``T1 @ T2 @ ...`` of 4x4 transforms (apply the right-most first)."""
+    out = np.eye(4)
+    for i, T in enumerate(Ts):
+        out = out @ _as_array(T, f"T[{i}]", (4, 4))
+    return out
+
+
+def transform_points(T, points) -> np.ndarray:
+    """Apply a 4x4 transform to points (N, 3)."""
+    T = _as_array(T, "T", (4, 4))
+    p = _as_array(points, "points", (3,))
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def canonical_to_camera(points, R, t, s) -> np.ndarray:
+    """``p_cam = R @ (s * p) + t`` for canonical points (N, 3) (the course's central formula)."""
+    return transform_points(sim3(R, t, s), points)
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """``T_cam_world`` (4x4) of an OpenCV camera at ``eye`` looking at ``target``.
+
+    ``up`` is the world up direction; the camera's y axis (image down) points away from it.
+    """
+    eye = _as_array(eye, "eye", (3,))
+    target = _as_array(target, "target", (3,))
+    up = _as_array(up, "up", (3,))
+    z = target - eye
+    if np.linalg.norm(z) < 1e-9:
+        raise ValueError("look_at: eye and target coincide")
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)  # image right = forward x up ... so that y = z x x points down
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: viewing direction is parallel to up")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R_world_cam = np.stack([x, y, z], axis=1)  # columns: camera axes in world
+    return sim3_inverse(make_pose(R_world_cam, eye))
+
+
+# ------------------------------------------------------------------------------------------ rotations
+def svd_plus(M) -> np.ndarray:
+    """Nearest rotation to a 3x3 matrix (batched ``(..., 3, 3)``): SVD with the determinant fix.
+
+    The paper's "SVD+": ``M = U S V^T  ->  R = U diag(1, 1, det(U V^T)) V^T``. The result is the
+    rotation closest to ``M`` in Frobenius norm (notebook 06).
+    """
+    M = _as_array(M, "M", (3, 3))
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros(M.shape[:-2] + (3, 3))
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    return U @ D @ Vt
+
+
+def is_rotation(R, atol: float = 1e-6) -> bool:
+    """True when ``R`` (3x3) is orthonormal with determinant +1."""
+    R = np.asarray(R, dtype=np.float64)
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=atol) and abs(np.linalg.det(R) - 1) < atol * 10)
+
+
+def canonicalize_symmetric_rotation(R) -> np.ndarray:
+    """Remove the twist about the canonical y axis from ``R`` (batched ``(..., 3, 3)``) (notebook 01).
+
+    For an object symmetric about y, ``R`` and ``R @ rot_y(b)`` describe the same object for every b,
+    so a network cannot be asked to regress one of them. Following the official code's
+    ``align_rotation``: with ``a = R00 + R22`` and ``b = R02 - R20``, right-multiply by the y rotation
+    whose cosine is ``a/n`` and sine ``-b/n`` (``n = hypot(a, b)``). The result keeps ``R @ y`` and is the
+    unique member of the class whose x-z block is symmetric (``R'02 == R'20``).
+    """
+    R = _as_array(R, "R", (3, 3))
+    a = R[..., 0, 0] + R[..., 2, 2]
+    b = R[..., 0, 2] - R[..., 2, 0]
+    n = np.hypot(a, b)
+    n = np.where(n < 1e-12, 1.0, n)
+    a = np.where(np.hypot(a, b) < 1e-12, 1.0, a / n)  # degenerate (y flipped by 180): keep R
+    b = b / n
+    S = np.zeros(R.shape)
+    S[..., 0, 0] = a
+    S[..., 0, 2] = -b
+    S[..., 1, 1] = 1.0
+    S[..., 2, 0] = b
+    S[..., 2, 2] = a
+    return R @ S
+
+
+def canonicalize_rotation(R, class_id: int) -> np.ndarray:
+    """The training target rotation: canonicalised for bottle, bowl and can, unchanged otherwise."""
+    if int(class_id) in SYMMETRIC_CLASS_IDS:
+        return canonicalize_symmetric_rotation(R)
+    return _as_array(R, "R", (3, 3)).copy()
+
+
+def rotation_error_deg(R1, R2, symmetric: bool = False) -> float:
+    """Angle between two rotations in degrees (notebook 01).
+
+    With ``symmetric=True`` only the y axes are compared (the angle between ``R1 @ y`` and ``R2 @ y``),
+    which is the NOCS rule for bottle, bowl, can and a mug whose handle is not visible.
+    """
+    R1 = _as_array(R1, "R1", (3, 3))
+    R2 = _as_array(R2, "R2", (3, 3))
+    if symmetric:
+        y1, y2 = R1[:, 1], R2[:, 1]
+        c = float(y1 @ y2 / (np.linalg.norm(y1) * np.linalg.norm(y2)))
+    else:
+        c = (float(np.trace(R1 @ R2.T)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
+    """NOCS symmetry rule: bottle, bowl, can always; a mug when its handle is not visible."""
+    return int(class_id) in SYMMETRIC_CLASS_IDS or (int(class_id) == MUG_CLASS_ID and not handle_visible)
+
+
+# ---------------------------------------------------------------------------------------------- boxes
+def box_corners(size) -> np.ndarray:
+    """The 8 corners (8, 3) of an axis-aligned box of extents ``size`` (3,) centred at the origin."""
+    size = _as_array(size, "size", (3,))
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    return signs * (size / 2.0)
+
+
+BOX_EDGES = ((0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7))

@@ -1,0 +1,1 @@
+"""Neural networks of the course: the shape auto-encoder and the CenterSnap network."""

@@ -1,0 +1,48 @@
+"""Where the course keeps its data and cached weights (notebook ``00``).
+
+Everything lives under one data root: ``data_small/`` at the top of the repository by default, or the
+folder named by the ``CSNAP_DATA`` environment variable. Notebooks ask this module for paths and never use
+relative ``../`` paths (``pytest --nbmake`` runs each notebook with its own folder as working directory).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def data_root() -> Path:
+    """The data root: ``$CSNAP_DATA`` if set, else ``<repo>/data_small``."""
+    env = os.environ.get("CSNAP_DATA")
+    return Path(env).expanduser().resolve() if env else REPO_ROOT / "data_small"
+
+
+def sample_dir() -> Path:
+    """The small committed sample of course scenes (``data_small/sample``; always inside the repo)."""
+    return REPO_ROOT / "data_small" / "sample"
+
+
+def split_dir(preset_name: str, split: str) -> Path:
+    """Folder of a generated split, e.g. ``data_small/course/train``."""
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+    return data_root() / preset_name / split
+
+
+def weights_dir() -> Path:
+    """Folder of cached model weights (git-ignored)."""
+    return data_root() / "weights"
+
+
+def cache_dir() -> Path:
+    """Folder for other cached artefacts (shape banks, evaluation results)."""
+    return data_root() / "cache"
+
+
+def ensure_dir(path: Path) -> Path:
+    """Create ``path`` (and parents) if needed and return it."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -1,0 +1,84 @@
+"""Seeding, atomic writes and an environment report (notebook ``00``)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import random
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+
+def seed_everything(seed: int = 0) -> np.random.Generator:
+    """Seed Python, NumPy and PyTorch in one place and return a NumPy ``Generator`` (notebook 00).
+
+    Library code never seeds at import; notebooks call this once in their setup cell.
+    """
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    random.seed(int(seed))
+    np.random.seed(int(seed) % (2**32))
+    try:
+        import torch
+    except ImportError:  # torch is always installed by the course; keep utils importable without it
+        pass
+    else:
+        torch.manual_seed(int(seed))
+    return np.random.default_rng(int(seed))
+
+
+@contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Write to a temporary file beside ``path`` and rename it into place when the block succeeds.
+
+    An interrupted write never leaves a half-written ``path`` behind.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def cpu_has_bf16() -> bool:
+    """True when this CPU has native bf16 matrix units (AMX-BF16 or AVX512-BF16) for fast autocast."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def environment_report() -> dict:
+    """Versions, threads and capabilities of this machine, as a dictionary (notebook 00)."""
+    import torch
+
+    report = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "cuda_available": torch.cuda.is_available(),
+        "bf16_fast_path": cpu_has_bf16(),
+        "tcmalloc_preloaded": "tcmalloc" in os.environ.get("LD_PRELOAD", ""),
+    }
+    try:
+        from csnap_lib import render
+
+        report["headless_rendering"] = render.check_headless()
+    except Exception as exc:  # report any failure of the renderer, do not crash the report
+        report["headless_rendering"] = f"failed: {type(exc).__name__}: {exc}"
+    return report

@@ -1,0 +1,21 @@
+"""Shared fixtures. The test command sets CSNAP_FAST=1; tests that write data use a temporary data root."""
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("CSNAP_FAST", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def tmp_data_root(tmp_path, monkeypatch):
+    """Point csnap_lib.paths at an empty temporary data root for the duration of a test."""
+    monkeypatch.setenv("CSNAP_DATA", str(tmp_path / "data"))
+    return tmp_path / "data"
