@@ -199,18 +199,27 @@ def _decode_labels(seg: np.ndarray) -> np.ndarray:
     return seg[..., 0] | (seg[..., 1] << 8) | (seg[..., 2] << 16)
 
 
-_DEFAULT: dict = {}
+_SHARED: dict = {}
+
+
+def get_renderer(width: int, height: int) -> Renderer:
+    """The process-wide :class:`Renderer` of size ``width x height`` (created once, then reused).
+
+    Sharing matters: pyrender's OpenGL contexts are expensive, and deleting one while another is in use
+    breaks the other's ``eglMakeCurrent``.
+    """
+    key = (int(width), int(height))
+    if key not in _SHARED:
+        _SHARED[key] = Renderer(*key)
+    return _SHARED[key]
 
 
 def render(items, K, width: int, height: int, lights=None, **kwargs) -> RenderResult:
-    """Render ``items`` with a process-wide cached :class:`Renderer` of size ``width x height``.
+    """Render ``items`` with the shared :class:`Renderer` of size ``width x height`` (notebook 01).
 
-    A one-call interface for notebooks (introduced in notebook 01): see :meth:`Renderer.render`.
+    A one-call interface: see :meth:`Renderer.render` for the arguments.
     """
-    key = (int(width), int(height))
-    if key not in _DEFAULT:
-        _DEFAULT[key] = Renderer(*key)
-    return _DEFAULT[key].render(items, K, lights=lights, **kwargs)
+    return get_renderer(width, height).render(items, K, lights=lights, **kwargs)
 
 
 def check_headless() -> str:

@@ -1,0 +1,373 @@
+"""The generated dataset: on-disk format, generator CLI and loader (notebook ``03``).
+
+Generate a split::
+
+    python -m csnap_lib.dataset generate --preset course --split train --n 3000 --seed 0 \\
+        --out data_small/course/train --workers 2
+
+writes ``scene_00000.npz ...`` and ``manifest.json``. The same arguments give byte-identical files (scene
+``i`` depends only on ``(seed, i)``), each file is written atomically, and a rerun after an interruption
+skips the finished scenes. ``--shard K/N`` generates only the indices ``i`` with ``i % N == K - 1``, so N
+machines can share a split and the union of their folders equals the single-machine result.
+
+Each scene file is an ``.npz`` holding at least (exact names, read by other tools):
+
+=================  ===============  =====================================================================
+key                shape, dtype     meaning
+=================  ===============  =====================================================================
+``rgb``            (H,W,3) uint8    colour image
+``depth``          (H,W) float32    clean rendered depth in metres, 0 = missing (noise is added in training)
+``instance_mask``  (H,W) int16      0 background, i + 1 for object i
+``K``              (3,3) float64    intrinsics
+``class_ids``      (N,) int64       1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug; 0 distractor
+``shape_ids``      (N,) int64       ``class_id * 10000 + instance seed`` (see ``csnap_lib.shapes``)
+``T_cam_obj``      (N,4,4) float64  rotation and translation only (object -> camera)
+``scales``         (N,) float64     metric bounding-box diagonal (m)
+``sizes``          (N,3) float64    canonical box extents (unit diagonal)
+``handle_visible`` (N,) bool        mugs: is any of the handle seen by the camera (others: True)
+``visible_pixels`` (N,) int64       pixels of the object in ``instance_mask``
+``T_cam_world``    (4,4) float64    camera pose (the table top is the world plane y = 0)
+=================  ===============  =====================================================================
+
+Only objects with at least one visible pixel are stored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import multiprocessing as mp
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from csnap_lib import geometry, paths, scenes, shapes
+from csnap_lib.config import Config, preset
+from csnap_lib.utils import atomic_write
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+N_DISTRACTORS = {"train": 6, "val": 3, "test": 3}
+
+# key -> (dtype kind, ndim, trailing shape or None)
+SCHEMA = {
+    "rgb": ("u", 3, (3,)),
+    "depth": ("f", 2, None),
+    "instance_mask": ("i", 2, None),
+    "K": ("f", 2, (3, 3)),
+    "class_ids": ("i", 1, None),
+    "shape_ids": ("i", 1, None),
+    "T_cam_obj": ("f", 3, (4, 4)),
+    "scales": ("f", 1, None),
+    "sizes": ("f", 2, (3,)),
+    "handle_visible": ("b", 1, None),
+    "visible_pixels": ("i", 1, None),
+    "T_cam_world": ("f", 2, (4, 4)),
+}
+
+
+class SceneFileError(ValueError):
+    """A scene file is truncated, corrupted or does not follow the format."""
+
+
+# ------------------------------------------------------------------------------------------ instances
+def instance_seeds(cfg: Config, split: str) -> tuple[dict, np.ndarray]:
+    """The shape instances a split may use: ``({class_id: seeds}, distractor_seeds)`` (notebook 03).
+
+    Test scenes use only test instances (novel shapes), as NOCS evaluates on unseen objects.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    n = {"train": cfg.shapes.n_train, "val": cfg.shapes.n_val, "test": cfg.shapes.n_test}[split]
+    cats = {cid: shapes.split_seeds(split, n) for cid in shapes.CATEGORY_IDS}
+    return cats, shapes.split_seeds(split, N_DISTRACTORS[split])
+
+
+# -------------------------------------------------------------------------------------------- render
+def render_spec(spec: "scenes.SceneSpec", renderer, rng: np.random.Generator) -> dict:
+    """Render a :class:`~csnap_lib.scenes.SceneSpec` and compute its per-object ground truth (notebook 03)."""
+    from csnap_lib import render
+
+    items, keys, owner, is_handle = [], [], [], []
+    table = scenes.table_mesh(spec.table_color, spec.table_tiles, rng)
+    items.append(render.RenderItem(table, spec.T_cam_world, color=None))
+    keys.append(None)
+    owner.append(-1)
+    is_handle.append(False)
+    for i, obj in enumerate(spec.objects):
+        shape = obj.shape()
+        T_cam_obj = spec.T_cam_world @ obj.T_world_obj
+        for part_name, part in shape.parts.items():
+            items.append(render.RenderItem(part, T_cam_obj, color=obj.color, scale=obj.scale,
+                                           roughness=0.5, metallic=0.1 if obj.class_id in (3, 4) else 0.0))
+            keys.append((obj.shape_id, part_name))
+            owner.append(i)
+            is_handle.append(part_name == "handle")
+    lights = [render.light_from_direction(d, inten, col) for d, inten, col in spec.lights]
+    out = renderer.render(items, spec.K, lights=lights, ambient=spec.ambient, bg_color=spec.background,
+                          cache_keys=keys)
+    owner = np.asarray(owner + [-1])  # label 0 (nothing) -> index -1 via owner[label - 1]
+    label_owner = owner[out.labels - 1]  # (H, W) object index or -1
+    handle_px = np.zeros(len(spec.objects), dtype=np.int64)
+    for label, (o, h) in enumerate(zip(owner[:-1], is_handle), start=1):
+        if h:
+            handle_px[o] += int(np.sum(out.labels == label))
+    visible = np.bincount(label_owner[label_owner >= 0], minlength=len(spec.objects))
+    keep = np.nonzero(visible > 0)[0]
+    remap = np.full(len(spec.objects) + 1, 0, dtype=np.int16)
+    remap[keep] = np.arange(1, len(keep) + 1, dtype=np.int16)
+    instance_mask = np.where(label_owner >= 0, remap[label_owner], 0).astype(np.int16)
+    min_handle_px = max(3, int(round(8 * spec.width * spec.height / (320 * 240))))
+    objs = [spec.objects[i] for i in keep]
+    return {
+        "rgb": out.rgb.astype(np.uint8),
+        "depth": out.depth.astype(np.float32),
+        "instance_mask": instance_mask,
+        "K": spec.K.astype(np.float64),
+        "class_ids": np.array([o.class_id for o in objs], dtype=np.int64),
+        "shape_ids": np.array([o.shape_id for o in objs], dtype=np.int64),
+        "T_cam_obj": np.array([spec.T_cam_world @ o.T_world_obj for o in objs], dtype=np.float64).reshape(-1, 4, 4),
+        "scales": np.array([o.scale for o in objs], dtype=np.float64),
+        "sizes": np.array([o.shape().size for o in objs], dtype=np.float64).reshape(-1, 3),
+        "handle_visible": np.array([(o.class_id != 6) or handle_px[i] >= min_handle_px
+                                    for i, o in zip(keep, objs)], dtype=bool),
+        "visible_pixels": visible[keep].astype(np.int64),
+        "T_cam_world": spec.T_cam_world.astype(np.float64),
+    }
+
+
+def make_scene(cfg: Config, split: str, index: int, seed: int, renderer) -> dict:
+    """Scene ``index`` of a split: drawn from ``default_rng([seed, index])``, rendered, with ground truth.
+
+    A draw in which no category object is visible is redrawn from the same generator.
+    """
+    cats, distractors = instance_seeds(cfg, split)
+    rng = np.random.default_rng([int(seed), int(index)])
+    for _ in range(20):
+        spec = scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
+                                   cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+        arrays = render_spec(spec, renderer, rng)
+        if np.any(arrays["class_ids"] > 0):
+            return arrays
+    raise RuntimeError(f"make_scene: no visible category object in 20 draws (seed {seed}, index {index})")
+
+
+# ------------------------------------------------------------------------------------------- file I/O
+def save_scene(path, arrays: dict) -> None:
+    """Write a scene ``.npz`` atomically and deterministically (fixed zip timestamps, sorted keys)."""
+    check_arrays(arrays, str(path))
+    with atomic_write(path, "wb") as f:
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+            for key in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buf.getvalue(), compresslevel=1)
+
+
+def check_arrays(arrays: dict, where: str = "scene") -> None:
+    """Raise :class:`SceneFileError` naming ``where`` and the problem if ``arrays`` break the format."""
+    missing = [k for k in SCHEMA if k not in arrays]
+    if missing:
+        raise SceneFileError(f"{where}: missing arrays {missing}")
+    for key, (kind, ndim, tail) in SCHEMA.items():
+        a = arrays[key]
+        if a.dtype.kind != kind or a.ndim != ndim or (tail and a.shape[-len(tail):] != tail):
+            raise SceneFileError(f"{where}: array {key!r} has shape {a.shape} dtype {a.dtype}; "
+                                 f"expected ndim {ndim}{' ending in ' + str(tail) if tail else ''}, kind {kind!r}")
+    h, w = arrays["depth"].shape
+    if arrays["rgb"].shape[:2] != (h, w) or arrays["instance_mask"].shape != (h, w):
+        raise SceneFileError(f"{where}: rgb {arrays['rgb'].shape}, depth {arrays['depth'].shape} and "
+                             f"instance_mask {arrays['instance_mask'].shape} sizes disagree")
+    n = len(arrays["class_ids"])
+    for key in ("shape_ids", "T_cam_obj", "scales", "sizes", "handle_visible", "visible_pixels"):
+        if len(arrays[key]) != n:
+            raise SceneFileError(f"{where}: {key!r} has {len(arrays[key])} entries but class_ids has {n}")
+    if arrays["instance_mask"].max(initial=0) > n:
+        raise SceneFileError(f"{where}: instance_mask refers to object {arrays['instance_mask'].max()} of {n}")
+    if not np.all(np.isfinite(arrays["depth"])):
+        raise SceneFileError(f"{where}: depth contains NaN or inf")
+
+
+def load_scene(path, check: bool = True) -> dict:
+    """Read a scene ``.npz`` into a dict of arrays; a clear :class:`SceneFileError` names a bad file."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneFileError(f"{path}: no such scene file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise SceneFileError(f"{path}: cannot be read ({type(exc).__name__}: {exc}); the file is truncated "
+                             f"or corrupted -- delete it and rerun the generator, which regenerates it") from exc
+    if check:
+        check_arrays(arrays, str(path))
+    return arrays
+
+
+def scene_path(out: Path, index: int) -> Path:
+    return Path(out) / f"scene_{index:05d}.npz"
+
+
+# ------------------------------------------------------------------------------------------ generator
+_WORKER: dict = {}
+
+
+def _worker_init(preset_name: str, split: str, seed: int, out: str) -> None:
+    from csnap_lib import render
+
+    cfg = preset(preset_name)
+    _WORKER.update(cfg=cfg, split=split, seed=seed, out=Path(out),
+                   renderer=render.get_renderer(cfg.render.width, cfg.render.height))
+
+
+def _worker_make(index: int) -> int:
+    w = _WORKER
+    save_scene(scene_path(w["out"], index), make_scene(w["cfg"], w["split"], index, w["seed"], w["renderer"]))
+    return index
+
+
+def parse_shard(shard: str | None) -> tuple[int, int]:
+    """``"K/N"`` -> ``(K, N)`` with 1 <= K <= N; ``None`` -> ``(1, 1)``."""
+    if shard is None:
+        return 1, 1
+    try:
+        k, n = (int(x) for x in shard.split("/"))
+    except ValueError as exc:
+        raise ValueError(f"--shard must look like K/N (e.g. 2/4), got {shard!r}") from exc
+    if not 1 <= k <= n:
+        raise ValueError(f"--shard K/N needs 1 <= K <= N, got {shard!r}")
+    return k, n
+
+
+def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int = 1,
+             shard: str | None = None, progress: bool = True) -> dict:
+    """Generate scenes ``0..n-1`` (or one shard of them) into ``out``; returns the manifest (notebook 03).
+
+    Finished files are skipped, so an interrupted run resumes where it stopped.
+    """
+    from tqdm.auto import tqdm
+
+    cfg = preset(preset_name)
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    k, num = parse_shard(shard)
+    out = paths.ensure_dir(Path(out))
+    todo = [i for i in range(n) if i % num == k - 1 and not scene_path(out, i).exists()]
+    mine = sum(1 for i in range(n) if i % num == k - 1)
+    if todo:
+        bar = tqdm(total=len(todo), desc=f"{preset_name}/{split}", unit="scene", disable=not progress)
+        if workers <= 1:
+            _worker_init(preset_name, split, seed, str(out))
+            for i in todo:
+                _worker_make(i)
+                bar.update()
+        else:
+            ctx = mp.get_context("spawn")  # a fresh OpenGL context per worker
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(preset_name, split, seed, str(out))) as pool:
+                for _ in pool.imap_unordered(_worker_make, todo, chunksize=4):
+                    bar.update()
+        bar.close()
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "generator_version": shapes.GENERATOR_VERSION,
+        "preset": preset_name,
+        "split": split,
+        "seed": int(seed),
+        "n": int(n),
+        "shard": f"{k}/{num}",
+        "count": mine,
+        "width": cfg.render.width,
+        "height": cfg.render.height,
+        "K": geometry.intrinsics(cfg.render.width, cfg.render.height).tolist(),
+        "parameters": {"shapes": cfg.to_dict()["shapes"], "data": cfg.to_dict()["data"],
+                       "instances_per_class": len(instance_seeds(cfg, split)[0][1]),
+                       "metric_extent_range": {str(c): r for c, r in scenes.METRIC_EXTENT_RANGE.items()}},
+    }
+    with atomic_write(out / "manifest.json", "w") as f:
+        json.dump(manifest, f, indent=2)
+    return manifest
+
+
+def split_seed(cfg: Config, split: str) -> int:
+    """The default generator seed of a split (from the preset)."""
+    return {"train": cfg.data.seed_train, "val": cfg.data.seed_val, "test": cfg.data.seed_test}[split]
+
+
+def split_size(cfg: Config, split: str) -> int:
+    """The default number of scenes of a split (from the preset)."""
+    return {"train": cfg.data.n_train, "val": cfg.data.n_val, "test": cfg.data.n_test}[split]
+
+
+def ensure_split(cfg: Config, split: str, workers: int | None = None, progress: bool = True) -> Path:
+    """Generate the preset's split under ``paths.split_dir`` if it is missing or incomplete; return the folder."""
+    out = paths.split_dir(cfg.name, split)
+    n = split_size(cfg, split)
+    if workers is None:
+        workers = 1 if n < 64 else min(2, os.cpu_count() or 1)
+    generate(cfg.name, split, n, split_seed(cfg, split), out, workers=workers, progress=progress)
+    return out
+
+
+# --------------------------------------------------------------------------------------------- loader
+class SceneDataset:
+    """A map-style dataset (usable with ``torch.utils.data.DataLoader``) over a folder of scene files.
+
+    ``dataset[i]`` returns the dict of :func:`load_scene` (numpy arrays: inputs and raw ground truth).
+    Every file is validated when read; a bad file raises :class:`SceneFileError` naming it.
+    """
+
+    def __init__(self, root, expect_size: tuple[int, int] | None = None):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"{self.root}: no such split folder; generate it with "
+                                    f"`python -m csnap_lib.dataset generate ...` or dataset.ensure_split(cfg, split)")
+        self.files = sorted(self.root.glob("scene_*.npz"))
+        if not self.files:
+            raise FileNotFoundError(f"{self.root}: holds no scene_*.npz files")
+        self.expect_size = expect_size
+        manifest = self.root / "manifest.json"
+        self.manifest = json.loads(manifest.read_text()) if manifest.exists() else None
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> dict:
+        arrays = load_scene(self.files[i])
+        if self.expect_size is not None and arrays["depth"].shape != tuple(self.expect_size):
+            raise SceneFileError(f"{self.files[i]}: image size {arrays['depth'].shape} but this dataset expects "
+                                 f"{tuple(self.expect_size)} (a file from another preset?)")
+        arrays["path"] = str(self.files[i])
+        return arrays
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m csnap_lib.dataset", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("generate", help="generate (or resume) a split")
+    g.add_argument("--preset", choices=["tiny", "course", "paper"], required=True)
+    g.add_argument("--split", choices=SPLITS, required=True)
+    g.add_argument("--n", type=int, help="number of scenes (default: the preset's split size)")
+    g.add_argument("--seed", type=int, help="generator seed (default: the preset's seed of the split)")
+    g.add_argument("--out", type=Path, help="output folder (default: data_small/<preset>/<split>)")
+    g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--shard", help="K/N: generate only the K-th of N disjoint parts")
+    args = parser.parse_args(argv)
+    cfg = preset(args.preset)
+    n = split_size(cfg, args.split) if args.n is None else args.n
+    seed = split_seed(cfg, args.split) if args.seed is None else args.seed
+    out = args.out or paths.split_dir(args.preset, args.split)
+    manifest = generate(args.preset, args.split, n, seed, out, workers=args.workers, shard=args.shard)
+    print(f"{out}: {manifest['count']} scenes ({args.preset}/{args.split}, seed {seed}, shard {manifest['shard']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""Scenes, depth noise and the on-disk dataset: determinism, ground truth consistent with pixels, errors."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from csnap_lib import dataset, depth_noise, geometry
+from csnap_lib.config import preset
+
+CFG = preset("tiny")
+
+
+def _md5(path):
+    return hashlib.md5(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def tiny_split(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny") / "train"
+    dataset.generate("tiny", "train", 6, 0, out, workers=1, progress=False)
+    return out
+
+
+def test_same_seed_same_bytes_other_seed_differs(tiny_split, tmp_path):
+    again = tmp_path / "again"
+    dataset.generate("tiny", "train", 3, 0, again, workers=1, progress=False)
+    for i in range(3):
+        assert _md5(dataset.scene_path(again, i)) == _md5(dataset.scene_path(tiny_split, i))
+    other = tmp_path / "other"
+    dataset.generate("tiny", "train", 1, 1, other, workers=1, progress=False)
+    assert _md5(dataset.scene_path(other, 0)) != _md5(dataset.scene_path(tiny_split, 0))
+
+
+def test_manifest(tiny_split):
+    m = json.loads((tiny_split / "manifest.json").read_text())
+    assert m["preset"] == "tiny" and m["split"] == "train" and m["count"] == 6 and m["seed"] == 0
+    assert np.allclose(m["K"], geometry.intrinsics(160, 120))
+    assert "generator_version" in m and "parameters" in m
+
+
+def test_resume_skips_finished_and_shards_union(tiny_split, tmp_path):
+    out = tmp_path / "sharded"
+    dataset.generate("tiny", "train", 6, 0, out, shard="1/2", progress=False)
+    assert sorted(p.name for p in out.glob("scene_*.npz")) == ["scene_00000.npz", "scene_00002.npz", "scene_00004.npz"]
+    dataset.generate("tiny", "train", 6, 0, out, shard="2/2", progress=False)
+    for i in range(6):
+        assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(tiny_split, i))
+    # a finished file is not rewritten on rerun
+    before = dataset.scene_path(out, 0).stat().st_mtime_ns
+    dataset.generate("tiny", "train", 6, 0, out, progress=False)
+    assert dataset.scene_path(out, 0).stat().st_mtime_ns == before
+    with pytest.raises(ValueError, match="K/N"):
+        dataset.parse_shard("3/2")
+
+
+def test_ground_truth_is_consistent_with_pixels(tiny_split):
+    """Depth points inside each object's mask, taken to its canonical frame, fall inside its canonical box;
+    the projected 3D box contains the mask."""
+    checked = 0
+    for scene in dataset.SceneDataset(tiny_split):
+        K = scene["K"]
+        for i, cid in enumerate(scene["class_ids"]):
+            mask = scene["instance_mask"] == i + 1
+            assert mask.sum() == scene["visible_pixels"][i] > 0
+            T = geometry.sim3(scene["T_cam_obj"][i][:3, :3], scene["T_cam_obj"][i][:3, 3], scene["scales"][i])
+            pts = geometry.depth_to_points(scene["depth"], K, mask=mask)
+            local = geometry.transform_points(geometry.sim3_inverse(T), pts)
+            half = scene["sizes"][i] / 2 + 2e-3  # 2 mm (unit-diagonal units) of slack
+            assert np.all(np.abs(local) <= half), f"class {cid}: point outside its box"
+            corners = geometry.transform_points(T, geometry.box_corners(scene["sizes"][i]))
+            if np.all(corners[:, 2] > 0):
+                uv = geometry.project(corners, K)
+                v, u = np.nonzero(mask)
+                assert u.min() >= uv[:, 0].min() - 1 and u.max() <= uv[:, 0].max() + 1
+                assert v.min() >= uv[:, 1].min() - 1 and v.max() <= uv[:, 1].max() + 1
+            assert np.isclose(np.linalg.norm(scene["sizes"][i]), 1.0, atol=1e-6)
+            assert geometry.is_rotation(scene["T_cam_obj"][i][:3, :3])
+            checked += 1
+        assert np.any(scene["class_ids"] > 0)
+        assert 0.3 < scene["depth"][scene["depth"] > 0].min() and scene["depth"].max() < 20
+    assert checked >= 6
+
+
+def test_test_split_uses_only_novel_instances():
+    train, _ = dataset.instance_seeds(CFG, "train")
+    test, _ = dataset.instance_seeds(CFG, "test")
+    for cid in train:
+        assert not set(train[cid]) & set(test[cid])
+
+
+def test_loader_errors_on_corrupted_and_truncated_files(tiny_split, tmp_path):
+    good = dataset.scene_path(tiny_split, 0).read_bytes()
+    truncated = tmp_path / "scene_00000.npz"
+    truncated.write_bytes(good[: len(good) // 2])
+    with pytest.raises(dataset.SceneFileError, match="scene_00000.npz.*truncated or corrupted"):
+        dataset.load_scene(truncated)
+    corrupted = tmp_path / "scene_00001.npz"
+    corrupted.write_bytes(good[:100] + bytes(200) + good[300:])
+    with pytest.raises(dataset.SceneFileError, match="scene_00001.npz"):
+        dataset.load_scene(corrupted)
+    arrays = dataset.load_scene(dataset.scene_path(tiny_split, 0))
+    arrays["scales"] = arrays["scales"][:-1]
+    with pytest.raises(dataset.SceneFileError, match="scales"):
+        dataset.check_arrays(arrays, "x")
+    wrong_size = dataset.SceneDataset(tiny_split, expect_size=(240, 320))
+    with pytest.raises(dataset.SceneFileError, match="image size"):
+        wrong_size[0]
+
+
+def test_depth_noise_corrupts_input_but_not_much(rng):
+    depth = np.full((120, 160), 1.0, np.float32)
+    depth[40:80, 50:110] = 0.7
+    noisy = depth_noise.add_depth_noise(depth, rng)
+    assert noisy.dtype == np.float32 and noisy.shape == depth.shape
+    dropped = (noisy == 0) & (depth > 0)
+    assert 0.005 < dropped.mean() < 0.3
+    # holes concentrate on the depth edges of the box
+    edge = np.zeros_like(depth, bool)
+    edge[38:42, 48:112] = edge[78:82, 48:112] = True
+    assert dropped[edge].mean() > 3 * dropped[~edge].mean()
+    ok = noisy > 0
+    assert np.abs(noisy[ok] - depth[ok]).mean() < 0.03  # centimetre-level correlated noise
+    assert np.array_equal(depth_noise.add_depth_noise(depth, rng, strength=0), depth)
+    with pytest.raises(ValueError):
+        depth_noise.add_depth_noise(depth.astype(np.uint16), rng)
