@@ -7,7 +7,8 @@ such noise on the *input* depth while the auxiliary depth target stays clean.
 The official parameters are given in millimetres/255 at 640x480 (1 unit = 0.255 m); here they are restated
 in metres and scaled to the image size, in the official order:
 
-1. gradient dropout: pixels whose depth gradient magnitude exceeds a random threshold (mean ~0.16 m/px at
+1. gradient dropout: pixels whose depth gradient magnitude (here a Sobel estimate; the official code uses
+   a Gaussian derivative with sigma 1) exceeds a random threshold (mean ~0.16 m/px at
    640x480) are dropped;
 2. border ellipses: ~Poisson(1000) small ellipses (radii ~Gamma(0.75, 0.75) px) centred on pixels with
    gradient > 0.026 m/px are dropped;
@@ -30,7 +31,26 @@ REF_W, REF_H = 640, 480
 
 
 def _grad_mag(d: np.ndarray) -> np.ndarray:
-    return ndimage.gaussian_gradient_magnitude(d, sigma=1.0)
+    """Depth gradient magnitude per pixel (Sobel, normalised to units per pixel; ~ a sigma-1 derivative)."""
+    gx = ndimage.sobel(d, axis=1, mode="nearest")
+    gy = ndimage.sobel(d, axis=0, mode="nearest")
+    return np.hypot(gx, gy) * 0.125
+
+
+def _interp_matrix(n_out: int, n_in: int) -> np.ndarray:
+    """(n_out, n_in) bilinear interpolation weights (pixel-centre aligned, edges clamped)."""
+    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    i0 = np.floor(x).astype(int)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    w = np.zeros((n_out, n_in), np.float32)
+    w[np.arange(n_out), i0] += 1 - (x - i0)
+    w[np.arange(n_out), i1] += x - i0
+    return w
+
+
+def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    flat = np.flatnonzero(mask)
+    return np.divmod(flat, mask.shape[1])
 
 
 def drop_ellipses(depth: np.ndarray, centres_v, centres_u, rng: np.random.Generator,
@@ -73,24 +93,24 @@ def add_depth_noise(depth, rng: np.random.Generator, strength: float = 1.0) -> n
     d[g > thr] = 0.0
     # 2. border ellipses on steep pixels
     g = _grad_mag(d)
-    cv, cu = np.nonzero(g > 0.1 * UNIT_M * px)
+    cv, cu = _nonzero(g > 0.1 * UNIT_M * px)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(1000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.75, 0.75)
     # 3. random dropout at valid pixels
-    cv, cu = np.nonzero(d > 0)
+    cv, cu = _nonzero(d > 0)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(3000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.8, 0.8)
     # 4. correlated Gaussian noise
     gh, gw = max(2, h // 40), max(2, w // 40)
     grid = rng.normal(0.0, 0.05 * UNIT_M * strength, size=(gh, gw)).astype(np.float32)
-    noise = ndimage.zoom(grid, (h / gh, w / gw), order=1, mode="nearest", grid_mode=True)[:h, :w]
+    noise = _interp_matrix(h, gh) @ grid @ _interp_matrix(w, gw).T  # bilinear upsampling to (H, W)
     valid = d > 0
     d[valid] += noise[valid]
     d[d < 0] = 0.0
     # 5. border ellipses again, on everything closer than 20 units
-    cv, cu = np.nonzero(d < 20 * UNIT_M)
+    cv, cu = _nonzero(d < 20 * UNIT_M)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(1000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.75, 0.75)

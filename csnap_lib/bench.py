@@ -1,0 +1,148 @@
+"""Benchmarks that print their figures: ``python -m csnap_lib.bench [--only NAME ...] [--json PATH]``.
+
+Timings are measured here, never asserted in unit tests. Each benchmark is a function returning a
+dictionary of named figures; ``BENCHES`` maps a name (for ``--only``) to it. The figures of all selected
+benchmarks are printed and, with ``--json``, written to one JSON file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+
+def timeit(fn, repeat: int = 10, warmup: int = 2) -> float:
+    """Median wall time of ``fn()`` in seconds over ``repeat`` calls after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+# ---- benchmark functions (each returns {figure_name: value}) -------------------------------------
+def bench_render(n: int = 200, workers: int = 2) -> dict:
+    """Scene generation at the course resolution: composition + rendering + writing, all workers.
+
+    ``render_scenes_per_s`` counts the whole run of ``python -m csnap_lib.dataset generate`` (pool start-up
+    included) over ``n`` scenes; ``render_ms_per_scene_1worker`` is the single-process cost of one scene.
+    """
+    import tempfile
+
+    from csnap_lib import dataset, render
+    from csnap_lib.config import preset
+
+    cfg = preset("course")
+    with tempfile.TemporaryDirectory() as tmp:
+        dataset.generate("course", "train", 4, 0, f"{tmp}/warm", workers=1, progress=False)  # shape caches
+        t0 = time.perf_counter()
+        dataset.generate("course", "train", n, 0, f"{tmp}/all", workers=workers, progress=False)
+        total = time.perf_counter() - t0
+        r = render.get_renderer(cfg.render.width, cfg.render.height)
+        single = timeit(lambda: dataset.save_scene(f"{tmp}/one.npz", dataset.make_scene(cfg, "train", 7, 0, r)),
+                        repeat=10, warmup=1)
+    return {"render_scenes_per_s": round(n / total, 1), "render_workers": workers,
+            "render_ms_per_scene_1worker": round(single * 1000, 1)}
+
+
+def bench_network(repeat: int = 30) -> dict:
+    """The CenterSnap forward pass (batch 1, eval) and the reconstruction of 6 objects from its maps.
+
+    ``network_ms_WxH``: median forward time of the inference set-up of notebook 05 (BatchNorm folded,
+    ``channels_last``, bf16 autocast where the CPU has native bf16, fp32 otherwise; CUDA when present);
+    ``network_ms_WxH_unfolded`` the same model with its BatchNorm layers kept. ``reconstruction_ms``: peak
+    extraction on a 640x480 output, reading 6 vectors, SVD+, decoding 6 shape codes with the course's decoder
+    (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the paper's 2048) and moving the points
+    into the camera frame.
+    """
+    import numpy as np
+    import torch
+
+    from csnap_lib import inference
+    from csnap_lib.config import preset
+    from csnap_lib.models import centersnap
+    from csnap_lib.models.autoencoder import PointCloudAE
+
+    torch.manual_seed(0)
+    device = centersnap.default_device()
+    model = centersnap.build_model(preset("course"), device).eval()
+    fast = centersnap.fold_batchnorm(model)
+    figures = {"network_params": centersnap.count_parameters(model), "network_device": device.type,
+               "network_autocast": str(centersnap.autocast_dtype(device)).replace("torch.", "")}
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    for w, h in ((320, 240), (640, 480)):
+        rgb = torch.rand(1, 3, h, w, device=device)
+        depth = 0.5 + torch.rand(1, 1, h, w, device=device)
+        for name, m in ((f"network_ms_{w}x{h}", fast), (f"network_ms_{w}x{h}_unfolded", model)):
+            def step(m=m):
+                m(rgb, depth)
+                sync()
+            with torch.no_grad(), centersnap.autocast_context(device):
+                figures[name] = round(1e3 * timeit(step, repeat=repeat, warmup=3), 2)
+        figures[f"network_gflops_{w}x{h}"] = round(centersnap.count_flops(model, h, w) / 1e9, 2)
+
+    rng = np.random.default_rng(0)
+    heat = np.zeros((60, 80), np.float32)  # a 640x480 output with 6 objects
+    cells = [(8, 10), (15, 40), (30, 70), (45, 20), (50, 55), (25, 25)]
+    for r, c in cells:
+        heat[r - 1:r + 2, c - 1:c + 2] = 0.5
+        heat[r, c] = 0.9
+    params = rng.normal(size=(141, 60, 80)).astype(np.float32)
+    for label, n_points in (("reconstruction_ms", preset("course").ae.n_out_points), ("reconstruction_ms_2048", 2048)):
+        ae = PointCloudAE(128, n_points).eval()
+
+        def reconstruct(ae=ae):
+            peaks = inference.extract_peaks(heat, 0.3)
+            code, R, t, s = inference.split_params(torch.from_numpy(inference.read_vectors(params, peaks)))
+            pts = ae.decode(code)  # (6, n_points, 3) canonical
+            return (s[:, None, None] * pts) @ R.transpose(1, 2) + t[:, None, :]  # (6, n_points, 3) camera
+
+        with torch.no_grad():
+            assert reconstruct().shape == (6, n_points, 3)
+            figures[label] = round(1e3 * timeit(reconstruct, repeat=repeat, warmup=3), 2)
+    return figures
+
+
+# (insert new benchmark functions above this line)
+
+BENCHES: dict = {
+    "render": bench_render,
+    "network": bench_network,
+    # (insert new registry entries above this line)
+}
+
+
+def main(argv=None) -> dict:
+    """Run the selected benchmarks, print each figure and optionally write them as JSON."""
+    parser = argparse.ArgumentParser(prog="python -m csnap_lib.bench", description=__doc__)
+    parser.add_argument("--only", nargs="+", choices=sorted(BENCHES), help="benchmarks to run (default: all)")
+    parser.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    figures: dict = {"torch_threads": args.threads}
+    for name in args.only or sorted(BENCHES):
+        print(f"== {name}", flush=True)
+        result = BENCHES[name]()
+        for key, value in result.items():
+            print(f"{key:>28s}: {value}", flush=True)
+        figures.update(result)
+    if args.json:
+        from csnap_lib.utils import atomic_write
+
+        with atomic_write(args.json, "w") as f:
+            json.dump(figures, f, indent=2)
+        print(f"wrote {args.json}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()
