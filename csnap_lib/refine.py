@@ -1,0 +1,459 @@
+"""CenterSnap-R: point-to-plane ICP refinement of a detection's pose against the depth image (notebook ``09``).
+
+The paper (Sec. IV, "CenterSnap-R") refines the regressed pose with "a standard point-to-plane iterative
+pose refinement between the projected canonical pointclouds in the 3D space and the depth-map". The official
+code does not contain it, so this module is the course's own version, kept short and explicit:
+
+1. **Observed points.** Back-project the depth pixels inside the 2D rectangle that the predicted box
+   (scaled by ``crop_margin`` and grown by ``max_corr_dist``) covers in the image, and keep those whose 3D
+   point lies inside that enlarged box. Normals come from the depth image (:func:`estimate_normals`).
+2. **Model points.** The reconstructed canonical cloud posed with ``p = R (s p_c) + t``. Only the points the
+   camera can see take part: a coarse z-buffer keeps, per image cell, the points near the front-most one,
+   and points that the observed depth shows to be hidden behind something closer (an occluder) are dropped.
+3. **Correspondences.** Each model point takes its nearest observed point (``scipy.spatial.cKDTree``); pairs
+   farther apart than a gate (``max_corr_dist``, shrinking over the iterations) are rejected.
+4. **Update.** One Gauss-Newton step of the Huber-weighted point-to-plane residual
+   ``r_i = n_i . (R_d (p_i - c) + c + t_d - q_i)`` for a small rotation ``R_d`` about the model centre ``c``
+   and a translation ``t_d``; scale is fixed.
+5. **Never worse.** Each pose is scored by how well it explains the observed points: the mean truncated
+   Huber point-to-plane distance from every observed point (a fixed set) to its nearest compatible model
+   point. The last iterate is returned if it scores within 5 % of the best pose seen, else the best one;
+   the input pose is kept unless the score went down.
+
+Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
+from a local plane fit of the canonical cloud.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from csnap_lib import geometry
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """The outcome of :func:`refine_pose` (notebook 09).
+
+    ``R`` (3, 3) and ``t`` (3,) are the refined pose (the input pose when the refinement did not lower the
+    cost: then ``accepted`` is False). ``n_inliers`` counts the model points with an observed point within
+    ``max_corr_dist`` at the returned pose; ``rmse_before`` / ``rmse_after`` are the point-to-plane RMSE (m)
+    of those inlier pairs at the input and the returned pose. ``converged`` tells whether the updates became
+    negligible before ``iterations`` ran out.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    n_inliers: int
+    rmse_before: float
+    rmse_after: float
+    converged: bool
+    accepted: bool = True
+
+
+class Detection(Protocol):
+    """What :func:`refine_detections` needs from a detection (an object with these attributes, or a dict)."""
+
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,)
+    s: float  # metric scale (bounding-box diagonal, m)
+    points_canon: np.ndarray  # (P, 3) reconstructed canonical cloud
+
+
+# -------------------------------------------------------------------------------------------- normals
+def _check_depth_k(depth, K, where: str) -> tuple[np.ndarray, np.ndarray]:
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"{where}: expected depth of shape (H, W), got {d.shape}")
+    if not np.issubdtype(d.dtype, np.floating):
+        raise ValueError(f"{where}: expected float depth in metres, got dtype {d.dtype}")
+    d = np.where(np.isfinite(d), d, 0.0).astype(np.float64)
+    if np.nanmax(d, initial=0.0) > 100.0:
+        raise ValueError(f"{where}: depth values up to {d.max():.1f}; expected metres (millimetres given?)")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"{where}: expected a finite 3x3 K, got shape {K.shape}")
+    return d, K
+
+
+def _backproject_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Every pixel lifted to the camera frame (H, W, 3); missing depth gives z = 0."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)  # (H, W) each
+    x = (u - K[0, 2]) / K[0, 0] * depth
+    y = (v - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], axis=-1)  # (H, W, 3)
+
+
+def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
+    """Unit surface normals (H, W, 3) from a depth image, pointing towards the camera (notebook 09).
+
+    The normal at a pixel is the cross product of the central differences of its back-projected
+    neighbours (left/right and up/down). It is zero where a neighbour has no depth or where the depth
+    jumps by more than ``max_rel_jump`` times the pixel's depth (an object silhouette), and on the border.
+    """
+    d, K = _check_depth_k(depth, K, "estimate_normals")
+    P = _backproject_image(d, K)  # (H, W, 3)
+    normals = np.zeros_like(P)
+    if d.shape[0] < 3 or d.shape[1] < 3:
+        return normals
+    c = d[1:-1, 1:-1]
+    left, right, up, down = d[1:-1, :-2], d[1:-1, 2:], d[:-2, 1:-1], d[2:, 1:-1]
+    ok = (c > 0) & (left > 0) & (right > 0) & (up > 0) & (down > 0)
+    tol = max_rel_jump * c
+    for nb in (left, right, up, down):
+        ok &= np.abs(nb - c) <= tol
+    du = P[1:-1, 2:] - P[1:-1, :-2]  # (H-2, W-2, 3) along image x
+    dv = P[2:, 1:-1] - P[:-2, 1:-1]  # along image y (down)
+    n = np.cross(dv, du)  # dv x du points towards the camera for a surface facing it
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    ok &= norm[..., 0] > 0
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-30), 0.0)
+    # a normal must face the camera: n . p < 0 (flip the rare ones that do not)
+    flip = np.sum(n * P[1:-1, 1:-1], axis=-1) > 0
+    n[flip] *= -1
+    normals[1:-1, 1:-1] = n
+    return normals
+
+
+# ------------------------------------------------------------------------------------ building blocks
+def _box_of(points_canon: np.ndarray, s: float, margin: float, pad: float = 0.0):
+    """Centre (3,) and half extents (3,) (metres, object frame) of the model's box, scaled by ``margin``
+    and then grown by ``pad`` metres on every side."""
+    lo, hi = points_canon.min(axis=0), points_canon.max(axis=0)
+    centre = s * (lo + hi) / 2.0
+    half = s * (hi - lo) / 2.0 * margin + pad + 1e-6
+    return centre, half
+
+
+def _inside_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndarray, half: np.ndarray):
+    local = (points - t) @ R - centre  # camera -> (scaled) canonical frame: R^T (p - t)
+    return np.all(np.abs(local) <= half, axis=-1)
+
+
+def _box_pixel_rect(R, t, centre, half, K, shape):
+    """Integer pixel rectangle (v0, v1, u0, u1), half-open, covering the box corners' projections."""
+    corners = geometry.box_corners(2.0 * half) + centre  # (8, 3) in the scaled canonical frame
+    cam = corners @ R.T + t  # (8, 3)
+    h, w = shape
+    if np.any(cam[:, 2] <= 1e-6):  # the box reaches behind the camera: use the whole image
+        return 0, h, 0, w
+    uv = cam @ K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int)
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+    return max(v0, 0), min(v1, h), max(u0, 0), min(u1, w)
+
+
+def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, occl_tol: float) -> np.ndarray:
+    """Boolean (P,) of model points the camera sees: near the front of their z-buffer cell, not occluded.
+
+    The cell size is chosen so that the projected cloud covers about P/8 cells (a few front points each).
+    """
+    z = X[:, 2]
+    vis = z > 1e-6
+    if not np.any(vis):
+        return vis
+    uv = X[vis] @ K.T
+    uv = uv[:, :2] / uv[:, 2:3]  # (P', 2)
+    extent = np.maximum(uv.max(axis=0) - uv.min(axis=0), 1.0)
+    cell = max(np.sqrt(extent[0] * extent[1] / max(len(uv) / 8.0, 1.0)), 1.0)
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)  # (P', 2)
+    key = ij[:, 1] * (int(extent[0] / cell) + 2) + ij[:, 0]
+    zmin = np.full(key.max() + 1, np.inf)
+    np.minimum.at(zmin, key, z[vis])
+    front = z[vis] <= zmin[key] + thickness
+    # occlusion by something closer in the observed depth at the point's own pixel
+    h, w = depth.shape
+    px = np.round(uv).astype(np.int64)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    observed = np.zeros(len(px))
+    observed[inside] = depth[px[inside, 1], px[inside, 0]]
+    occluded = (observed > 0) & (observed < z[vis] - occl_tol)
+    out = np.zeros(len(X), dtype=bool)
+    out[np.flatnonzero(vis)] = front & ~occluded
+    return out
+
+
+def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
+    """Unoriented unit normals (P, 3) of a point cloud (the least-variance direction of each point's k-NN)
+    and the cloud's noise level: the median RMS distance of a neighbourhood from its best-fit plane."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k)  # (P, k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)  # (P, k, 3)
+    cov = np.einsum("pki,pkj->pij", nb, nb) / k  # (P, 3, 3)
+    vals, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    return vecs[:, :, 0], float(np.median(np.sqrt(np.maximum(vals[:, 0], 0.0))))
+
+
+def _huber(r: np.ndarray, delta: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= delta, 0.5 * r * r, delta * (a - 0.5 * delta))
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation of axis-angle vector ``w`` (3,)."""
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
+
+
+# ------------------------------------------------------------------------------------------- the ICP
+def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
+                max_corr_dist: float = 0.02, huber: float = 0.005, exclude_mask=None,
+                history: list | None = None) -> RefineResult:
+    """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 09).
+
+    ``points_canon`` (P, 3) is the reconstructed canonical cloud, ``(R, t, s)`` the predicted pose and
+    metric scale (``p = R (s p_c) + t``; ``s`` stays fixed), ``depth`` (H, W) float metres with 0 = missing,
+    ``K`` (3, 3). ``exclude_mask`` (H, W) bool marks pixels to ignore (e.g. other objects). ``huber`` is the
+    Huber threshold (m) of the robust weights, ``max_corr_dist`` the largest accepted model-to-observed
+    distance (m). The returned pose never explains the observed depth worse than the input does (see
+    the module docstring); without enough observed points the input pose comes back with NaN RMSEs. See
+    :class:`RefineResult`. Pass a list as ``history`` to receive one dict per pose tried (``R``, ``t``,
+    ``cost``, ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
+    """
+    P = np.asarray(points_canon, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 3 or not np.all(np.isfinite(P)):
+        raise ValueError(f"refine_pose: points_canon must be finite (P, 3) with P >= 3, got {P.shape}")
+    R0 = np.asarray(R, dtype=np.float64)
+    if R0.shape != (3, 3) or not geometry.is_rotation(R0, atol=1e-4):
+        raise ValueError(f"refine_pose: R must be a 3x3 rotation (orthonormalise with geometry.svd_plus), "
+                         f"got shape {R0.shape}")
+    t0 = np.asarray(t, dtype=np.float64).reshape(-1)
+    if t0.shape != (3,) or not np.all(np.isfinite(t0)):
+        raise ValueError(f"refine_pose: t must be a finite (3,) translation in metres, got {np.shape(t)}")
+    s = float(s)
+    if not np.isfinite(s) or s <= 0:
+        raise ValueError(f"refine_pose: s must be a positive scale in metres, got {s}")
+    d, K = _check_depth_k(depth, K, "refine_pose")
+    for name, v in (("crop_margin", crop_margin), ("max_corr_dist", max_corr_dist), ("huber", huber)):
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"refine_pose: {name} must be positive, got {v}")
+    if int(iterations) < 0:
+        raise ValueError(f"refine_pose: iterations must be >= 0, got {iterations}")
+    valid = d > 0
+    if exclude_mask is not None:
+        ex = np.asarray(exclude_mask, dtype=bool)
+        if ex.shape != d.shape:
+            raise ValueError(f"refine_pose: exclude_mask shape {ex.shape} != depth shape {d.shape}")
+        valid &= ~ex
+
+    # 1. observed points in the enlarged predicted box, with normals from the depth image
+    # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
+    # can never be a correspondence of a model point inside it
+    centre, half = _box_of(P, s, crop_margin, pad=max_corr_dist)
+    v0, v1, u0, u1 = _box_pixel_rect(R0, t0, centre, half, K, d.shape)
+    unchanged = RefineResult(R0.copy(), t0.copy(), 0, float("nan"), float("nan"), False, False)
+    if v1 <= v0 or u1 <= u0:
+        return unchanged
+    crop = d[v0:v1, u0:u1]
+    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # (h, w) pixel coordinates of the crop
+    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)  # (h, w, 3)
+    pad = 1  # normals need one pixel of context around the crop
+    pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
+    K_pad = K.copy()
+    K_pad[0, 2] -= pu0
+    K_pad[1, 2] -= pv0
+    nrm = estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+    keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
+    step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
+    keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
+    Q, N = pts[keep], nrm[keep]  # (n, 3) each
+    Q_in = _inside_box(Q, R0, t0, centre, half)
+    Q, N = Q[Q_in], N[Q_in]
+    if len(Q) < 6:
+        return unchanged
+
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(Q)
+    Nm, noise = _cloud_normals(P)  # (P, 3) model normals (canonical frame, unoriented), noise level
+    # z-buffer: a point is visible within 15 % of the object size of its cell's front (a cell is several
+    # pixels wide, so an oblique face spans some depth in it), more for a noisy cloud (else only the points
+    # that the noise pushed towards the camera would count, biasing the depth)
+    thickness = s * max(0.15, 10.0 * noise)
+    occl_tol = max(3.0 * max_corr_dist, 0.1 * s)  # an observed surface this much in front hides the point
+    pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
+    gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
+    max_rot_step = np.radians(5.0)  # trust region of one update
+    normal_cos = 0.8  # a pair's normals may differ by at most ~37 degrees (rejects e.g. side face vs table)
+
+    def posed(Rm, tm):
+        """Visible posed model points (n, 3) and their normals (n, 3)."""
+        X = (s * P) @ Rm.T + tm  # (P, 3)
+        vis = _visible(X, K, d, thickness, occl_tol)
+        return X[vis], Nm[vis] @ Rm.T
+
+    def pairs(X, NX, gate):
+        """Model -> observed pairs: the nearest of the 4 nearest observed points with a compatible normal.
+
+        Returns the indices into ``X`` that found a partner and the partners' indices into ``Q``."""
+        dist, idx = tree.query(X, k=min(4, len(Q)), distance_upper_bound=gate)  # (n, 4)
+        ok = np.isfinite(dist)
+        ok &= np.abs(np.einsum("nj,nkj->nk", NX, N[np.minimum(idx, len(Q) - 1)])) >= normal_cos
+        first = np.argmax(ok, axis=1)
+        has = ok[np.arange(len(X)), first]
+        return np.flatnonzero(has), idx[np.arange(len(X)), first][has]
+
+    truncated = float(_huber(np.array(max_corr_dist), huber))
+    stride = max(1, len(Q) // 800)  # the cost needs a fixed sample of the observed points, not all of them
+    Qc, Nc = Q[::stride], N[::stride]
+
+    def cost_of(Rm, tm) -> float:
+        """How badly the posed model explains the observed crop: the mean truncated Huber point-to-plane
+        residual of every observed point to its nearest compatible model point. The observed set is fixed,
+        so a pose cannot lower the cost by hiding model points."""
+        X = (s * P) @ Rm.T + tm  # (P, 3)
+        NX = Nm @ Rm.T
+        dist, idx = cKDTree(X).query(Qc, k=min(2, len(X)), distance_upper_bound=max_corr_dist)  # (n, 2)
+        ok = np.isfinite(dist)
+        ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= normal_cos
+        first = np.argmax(ok, axis=1)
+        has = ok[np.arange(len(Qc)), first]
+        j = idx[np.arange(len(Qc)), first][has]
+        r = np.einsum("ij,ij->i", Nc[has], X[j] - Qc[has])
+        return float((np.sum(_huber(r, huber)) + (len(Qc) - len(r)) * truncated) / len(Qc))
+
+    def stats(Rm, tm):
+        """Inlier count and point-to-plane RMSE of the visible model points' pairs within max_corr_dist."""
+        X, NX = posed(Rm, tm)
+        if len(X) == 0:
+            return 0, float("nan")
+        i, j = pairs(X, NX, max_corr_dist)
+        r = np.einsum("ij,ij->i", N[j], X[i] - Q[j])
+        return int(len(i)), (float(np.sqrt(np.mean(r**2))) if r.size else float("nan"))
+
+    cost0 = cost_of(R0, t0)
+    if history is not None:
+        history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
+    best = (cost0, R0, t0)
+    Rk, tk, cost_k = R0.copy(), t0.copy(), cost0
+    converged = False
+    for k in range(int(iterations)):
+        gate = max(max_corr_dist * 0.75**k, gate_floor)
+        X, NX = posed(Rk, tk)
+        if len(X) < 6:
+            break
+        i, j = pairs(X, NX, gate)
+        if len(i) < 6:
+            break
+        Xi, Qi, Ni = X[i], Q[j], N[j]  # (n, 3) each
+        c = Xi.mean(axis=0)
+        r = np.einsum("ij,ij->i", Ni, Xi - Qi)  # (n,) point-to-plane residuals
+        wts = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))  # Huber IRLS weights
+        J = np.concatenate([np.cross(Xi - c, Ni), Ni], axis=1)  # (n, 6): d r / d (rotation, translation)
+        H = J.T @ (J * wts[:, None])  # (6, 6)
+        g = J.T @ (wts * r)
+        lever2 = float(np.mean(np.sum((Xi - c) ** 2, axis=1)))
+        # Levenberg-Marquardt damping keeps weakly observed directions (a single visible face, the axis of a
+        # cylinder) still; the step is then clipped to a small trust region.
+        damping = 0.05 * np.diag(np.diag(H)) + 1e-4 * wts.sum() * np.diag([lever2] * 3 + [1.0] * 3)
+        step = -np.linalg.solve(H + damping, g)
+        rot_norm, trans_norm = np.linalg.norm(step[:3]), np.linalg.norm(step[3:])
+        if rot_norm > max_rot_step:
+            step[:3] *= max_rot_step / rot_norm
+        if trans_norm > gate:
+            step[3:] *= gate / trans_norm
+        Rd = _exp_so3(step[:3])
+        Rk = geometry.svd_plus(Rd @ Rk)
+        tk = Rd @ (tk - c) + c + step[3:]
+        cost_k = cost_of(Rk, tk)
+        if history is not None:
+            history.append({"R": Rk.copy(), "t": tk.copy(), "cost": cost_k, "n_pairs": int(len(i)), "gate": gate})
+        if cost_k < best[0]:
+            best = (cost_k, Rk.copy(), tk.copy())
+        if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5:
+            converged = True
+            break
+
+    cost, Rb, tb = best
+    if iterations and cost_k < cost0 and cost_k <= 1.05 * cost:
+        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
+        cost, Rb, tb = cost_k, Rk, tk
+    accepted = cost < cost0
+    n0, rmse0 = stats(R0, t0)
+    n_in, rmse = stats(Rb, tb) if accepted else (n0, rmse0)
+    return RefineResult(Rb.copy(), tb.copy(), n_in, rmse0, rmse, converged, bool(accepted))
+
+
+# ------------------------------------------------------------------------------------- many objects
+def _get(det: Any, key: str):
+    if isinstance(det, Mapping):
+        if key not in det:
+            raise ValueError(f"refine_detections: a detection dict lacks key {key!r} (needs R, t, s, points_canon)")
+        return det[key]
+    if not hasattr(det, key):
+        raise ValueError(f"refine_detections: a detection lacks attribute {key!r} (needs R, t, s, points_canon)")
+    return getattr(det, key)
+
+
+def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult):
+    if isinstance(det, Mapping):
+        out = dict(det)
+        out["R"], out["t"], out["refine"] = R, t, result
+        return out
+    if dataclasses.is_dataclass(det) and not isinstance(det, type):
+        return dataclasses.replace(det, R=R, t=t)
+    out = copy.copy(det)
+    out.R, out.t = R, t
+    return out
+
+
+def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = True,
+                      return_results: bool = False, **kwargs):
+    """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 09).
+
+    Each detection is a dict or an object with ``R``, ``t``, ``s`` and ``points_canon``; a dict copy also
+    gets the :class:`RefineResult` under ``"refine"``; a dataclass is copied with ``dataclasses.replace``.
+    A rotation that is not orthonormal (a raw network output) is first projected with
+    ``geometry.svd_plus``. With ``exclude_others`` the pixels whose 3D point lies inside another
+    detection's predicted box but outside this one's are ignored, so that a neighbour's surface inside
+    the enlarged crop does not pull the pose; points inside both boxes are kept (they may well be ours).
+    ``kwargs`` go to :func:`refine_pose`. With ``return_results`` returns ``(copies, results)``.
+    """
+    d, Kc = _check_depth_k(depth, K, "refine_detections")
+    poses = []
+    for det in detections:
+        R = np.asarray(_get(det, "R"), dtype=np.float64)
+        if R.shape == (3, 3) and np.all(np.isfinite(R)) and not geometry.is_rotation(R, atol=1e-4):
+            R = geometry.svd_plus(R)
+        P = np.asarray(_get(det, "points_canon"), dtype=np.float64)
+        if P.ndim != 2 or P.shape[1:] != (3,) or len(P) < 3:
+            raise ValueError(f"refine_detections: points_canon must be (P, 3) with P >= 3, got {P.shape}")
+        poses.append((R, np.asarray(_get(det, "t"), dtype=np.float64).reshape(-1), float(_get(det, "s")), P))
+
+    inside = []
+    if exclude_others and len(detections) > 1:
+        cloud = _backproject_image(d, Kc).reshape(-1, 3)  # (H*W, 3)
+        has_depth = d.reshape(-1) > 0
+        for R, t, s, P in poses:
+            centre, half = _box_of(P, s, 1.0)
+            inside.append((_inside_box(cloud, R, t, centre, half) & has_depth).reshape(d.shape))
+
+    user_mask = kwargs.pop("exclude_mask", None)
+    out, results = [], []
+    for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
+        mask = None if user_mask is None else np.asarray(user_mask, dtype=bool).copy()
+        if inside:
+            others = np.zeros(d.shape, dtype=bool)
+            for j, m in enumerate(inside):
+                if j != i:
+                    others |= m
+            others &= ~inside[i]
+            mask = others if mask is None else (mask | others)
+        res = refine_pose(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
+        results.append(res)
+        out.append(_with_pose(det, res.R, res.t, res))
+    return (out, results) if return_results else out

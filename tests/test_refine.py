@@ -1,0 +1,252 @@
+"""Tests of csnap_lib.refine (CenterSnap-R ICP) on synthetic depth images made without the renderer.
+
+The scenes are ray cast exactly in numpy at 160x120: boxes on a table plane seen from above at 35 degrees.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from csnap_lib import geometry as G
+from csnap_lib import refine
+
+W, H = 160, 120
+K = G.intrinsics(W, H)
+EXTENTS = np.array([0.6, 0.5, 0.4]) / np.linalg.norm([0.6, 0.5, 0.4])  # canonical box, unit diagonal
+S = 0.2  # metric diagonal (m)
+AZIMUTH = np.radians(20.0)
+
+
+def camera() -> np.ndarray:
+    el = np.radians(35.0)
+    eye = 0.6 * np.array([np.cos(el) * np.sin(AZIMUTH), np.sin(el), np.cos(el) * np.cos(AZIMUTH)])
+    return G.look_at(eye, [0.0, 0.04, 0.0])  # T_cam_world, world y up, table top at y = 0
+
+
+def box_on_table(T_cw, position, yaw):
+    """(R, t) in the camera of the box standing on the table at world ``position`` (x, 0, z)."""
+    T = T_cw @ G.make_pose(G.rot_y(yaw), np.asarray(position, float) + [0.0, S * EXTENTS[1] / 2, 0.0])
+    return T[:3, :3], T[:3, 3]
+
+
+def pixel_rays() -> np.ndarray:
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+
+
+def raycast(T_cw, boxes, table=True) -> np.ndarray:
+    """Exact depth (H, W) float32 of boxes [(R, t)] (extents S * EXTENTS) and the table plane y = 0."""
+    rays = pixel_rays()  # (HW, 3), z = 1 so the ray parameter is the depth
+    depth = np.full(len(rays), np.inf)
+    if table:
+        n, p = T_cw[:3, :3] @ [0.0, 1.0, 0.0], T_cw[:3, 3]
+        den = rays @ n
+        lam = (n @ p) / np.where(np.abs(den) < 1e-12, 1e-12, den)
+        depth = np.where(lam > 0, lam, np.inf)
+    half = S * EXTENTS / 2
+    for R, t in boxes:  # slab test in the box frame
+        o, dirs = -R.T @ t, rays @ R
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-half - o) / dirs, (half - o) / dirs
+        t_in = np.nanmax(np.minimum(t1, t2), axis=1)
+        t_out = np.nanmin(np.maximum(t1, t2), axis=1)
+        hit = (t_out >= t_in) & (t_in > 0) & (t_in < depth)
+        depth = np.where(hit, t_in, depth)
+    depth[~np.isfinite(depth)] = 0.0
+    return depth.reshape(H, W).astype(np.float32)
+
+
+def box_surface(n, rng) -> np.ndarray:
+    """n points uniformly on the canonical box surface (the 'reconstructed' cloud)."""
+    half = EXTENTS / 2
+    areas = np.array([EXTENTS[1] * EXTENTS[2], EXTENTS[0] * EXTENTS[2], EXTENTS[0] * EXTENTS[1]])
+    face = rng.choice(3, size=n, p=areas / areas.sum())
+    pts = rng.uniform(-half, half, size=(n, 3))
+    pts[np.arange(n), face] = rng.choice([-1.0, 1.0], size=n) * half[face]
+    return pts
+
+
+def perturb(R, t, rng, deg=5.0, cm=1.5):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    dt = rng.normal(size=3)
+    dt *= cm / 100 / np.linalg.norm(dt)
+    return refine._exp_so3(np.radians(deg) * axis) @ R, t + dt
+
+
+def errors(R, t, R_gt, t_gt):
+    return G.rotation_error_deg(R, R_gt), 1000.0 * float(np.linalg.norm(t - t_gt))  # degrees, mm
+
+
+@pytest.fixture(scope="module")
+def scene():
+    T_cw = camera()
+    R, t = box_on_table(T_cw, [0.0, 0.0, 0.0], yaw=1.13)
+    depth = raycast(T_cw, [(R, t)])
+    P = box_surface(1024, np.random.default_rng(0))
+    return T_cw, R, t, depth, P
+
+
+# ------------------------------------------------------------------------------------------ normals
+def test_estimate_normals_of_a_tilted_plane():
+    n_true = np.array([0.3, -0.4, -1.0])
+    n_true /= np.linalg.norm(n_true)  # faces the camera (n . p < 0)
+    p0 = np.array([0.0, 0.0, 1.0])
+    rays = pixel_rays()
+    depth = ((n_true @ p0) / (rays @ n_true)).reshape(H, W).astype(np.float32)
+    depth[50, 70] = 0.0  # a hole
+    nrm = refine.estimate_normals(depth, K)
+    assert nrm.shape == (H, W, 3)
+    inner = nrm[1:-1, 1:-1].reshape(-1, 3)
+    defined = np.linalg.norm(inner, axis=1) > 0
+    assert np.allclose(inner[defined], n_true, atol=1e-4)
+    # undefined on the border, at the hole and next to it
+    assert np.all(nrm[0] == 0) and np.all(nrm[:, -1] == 0)
+    assert np.all(nrm[50, 70] == 0) and np.all(nrm[50, 71] == 0) and np.all(nrm[49, 70] == 0)
+    assert np.linalg.norm(nrm[60, 100]) == pytest.approx(1.0)
+
+
+def test_estimate_normals_zero_at_silhouettes(scene):
+    T_cw, R, t, depth, _ = scene
+    box_only = raycast(T_cw, [(R, t)], table=False)
+    nrm = refine.estimate_normals(box_only, K)
+    edge = (box_only > 0) & ~((np.roll(box_only, 1, 1) > 0) & (np.roll(box_only, -1, 1) > 0))
+    assert np.all(np.linalg.norm(nrm[edge], axis=-1) == 0)
+    facing = np.einsum("hwc,hwc->hw", nrm, refine._backproject_image(box_only.astype(float), K))
+    assert np.all(facing <= 1e-12)  # every normal points towards the camera
+
+
+# ---------------------------------------------------------------------------------------- refine_pose
+def test_recovers_a_small_perturbation(scene):
+    _, R, t, depth, P = scene
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        R0, t0 = perturb(R, t, rng)
+        assert errors(R0, t0, R, t) == pytest.approx((5.0, 15.0))
+        res = refine.refine_pose(P, R0, t0, S, depth, K)
+        rot, trans = errors(res.R, res.t, R, t)
+        assert rot < 1.0 and trans < 3.0, (rot, trans)
+        assert res.accepted and res.rmse_after < 0.5 * res.rmse_before and res.n_inliers > 100
+        assert G.is_rotation(res.R)
+
+
+def test_a_correct_pose_stays_correct(scene):
+    _, R, t, depth, P = scene
+    res = refine.refine_pose(P, R, t, S, depth, K)
+    rot, trans = errors(res.R, res.t, R, t)
+    assert rot < 0.3 and trans < 1.0, (rot, trans)
+
+
+def test_survives_20_percent_outliers(scene):
+    _, R, t, depth, P = scene
+    rng = np.random.default_rng(2)
+    v0, v1, u0, u1 = refine._box_pixel_rect(R, t, *refine._box_of(P, S, 1.3), K, depth.shape)
+    noisy = depth.copy()
+    region = noisy[v0:v1, u0:u1]  # a view
+    hit = rng.random(region.shape) < 0.2
+    region[hit] += rng.uniform(-0.05, 0.05, size=int(hit.sum())).astype(np.float32)  # spikes of up to 5 cm
+    for _ in range(2):
+        R0, t0 = perturb(R, t, rng)
+        res = refine.refine_pose(P, R0, t0, S, noisy, K)
+        rot, trans = errors(res.R, res.t, R, t)
+        assert rot < 1.5 and trans < 3.0, (rot, trans)
+
+
+def test_occlusion_by_a_neighbour_in_front():
+    T_cw = camera()
+    R, t = box_on_table(T_cw, [0.0, 0.0, 0.0], yaw=1.13)
+    forward = np.array([np.sin(AZIMUTH), 0.0, np.cos(AZIMUTH)])
+    sideways = np.array([np.cos(AZIMUTH), 0.0, -np.sin(AZIMUTH)])
+    Rb, tb = box_on_table(T_cw, 0.16 * forward + 0.05 * sideways, yaw=0.4)  # hides about half of the box
+    depth = raycast(T_cw, [(R, t), (Rb, tb)])
+    alone = raycast(T_cw, [(R, t)])
+    assert np.sum(depth < alone - 0.01) > 300  # the neighbour really covers the box
+    P = box_surface(1024, np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        R0, t0 = perturb(R, t, rng)
+        res = refine.refine_pose(P, R0, t0, S, depth, K)
+        rot, trans = errors(res.R, res.t, R, t)
+        assert rot < 1.5 and trans < 3.0, (rot, trans)
+
+
+def test_never_worse_and_history(scene):
+    _, R, t, depth, P = scene
+    rng = np.random.default_rng(5)
+    R0, t0 = perturb(R, t, rng, deg=40.0, cm=6.0)  # far outside the basin of convergence
+    history = []
+    res = refine.refine_pose(P, R0, t0, S, depth, K, history=history)
+    assert len(history) >= 2 and np.array_equal(history[0]["R"], R0)
+    returned = [h["cost"] for h in history if np.array_equal(h["R"], res.R) and np.array_equal(h["t"], res.t)]
+    assert returned, "the returned pose is one of the poses tried"
+    if res.accepted:
+        assert returned[0] < history[0]["cost"]
+    else:
+        assert np.array_equal(res.R, R0) and np.array_equal(res.t, t0)
+    # whatever happened, the result does not explain the depth worse than the start
+    assert returned[0] <= history[0]["cost"]
+
+
+def test_no_observation_returns_the_input(scene):
+    _, R, t, _, P = scene
+    empty = np.zeros((H, W), np.float32)
+    res = refine.refine_pose(P, R, t, S, empty, K)
+    assert not res.accepted and res.n_inliers == 0 and np.isnan(res.rmse_after)
+    assert np.array_equal(res.R, R) and np.array_equal(res.t, t)
+    # everything masked out: the same
+    _, _, _, depth, _ = scene
+    res = refine.refine_pose(P, R, t, S, depth, K, exclude_mask=np.ones((H, W), bool))
+    assert not res.accepted and np.array_equal(res.t, t)
+    # zero iterations never move
+    R0, t0 = perturb(R, t, np.random.default_rng(6))
+    res = refine.refine_pose(P, R0, t0, S, depth, K, iterations=0)
+    assert np.array_equal(res.R, R0) and not res.accepted
+
+
+def test_input_validation(scene):
+    _, R, t, depth, P = scene
+    with pytest.raises(ValueError, match="rotation"):
+        refine.refine_pose(P, 1.1 * R, t, S, depth, K)
+    with pytest.raises(ValueError, match="metres"):
+        refine.refine_pose(P, R, t, S, (depth * 1000).astype(np.uint16), K)
+    with pytest.raises(ValueError, match="millimetres"):
+        refine.refine_pose(P, R, t, S, depth * 1000, K)
+    with pytest.raises(ValueError, match="points_canon"):
+        refine.refine_pose(P[:, :2], R, t, S, depth, K)
+    with pytest.raises(ValueError, match="scale"):
+        refine.refine_pose(P, R, t, -1.0, depth, K)
+    with pytest.raises(ValueError, match="exclude_mask"):
+        refine.refine_pose(P, R, t, S, depth, K, exclude_mask=np.ones((2, 2), bool))
+    with pytest.raises(ValueError, match="lacks"):
+        refine.refine_detections([{"R": R, "t": t}], depth, K)
+
+
+# ------------------------------------------------------------------------------------- many objects
+@dataclasses.dataclass
+class Det:
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    points_canon: np.ndarray
+    class_id: int = 1
+
+
+def test_refine_detections_two_boxes():
+    T_cw = camera()
+    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
+    depth = raycast(T_cw, truth)
+    P = box_surface(1024, np.random.default_rng(7))
+    rng = np.random.default_rng(8)
+    starts = [perturb(R, t, rng) for R, t in truth]
+    raw = 1.02 * starts[0][0]  # a raw, slightly non-orthonormal network rotation is projected first
+    dets = [{"R": raw, "t": starts[0][1], "s": S, "points_canon": P, "class_id": 3},
+            Det(starts[1][0], starts[1][1], S, P)]
+    out, results = refine.refine_detections(dets, depth, K, return_results=True)
+    assert isinstance(out[0], dict) and isinstance(out[1], Det) and len(results) == 2
+    assert out[0]["class_id"] == 3 and out[0]["refine"] is results[0]
+    assert np.array_equal(dets[0]["R"], raw) and np.array_equal(dets[1].t, starts[1][1])  # inputs untouched
+    assert G.is_rotation(out[0]["R"]) and G.is_rotation(out[1].R)
+    for (Ro, to), (R, t) in zip([(out[0]["R"], out[0]["t"]), (out[1].R, out[1].t)], truth, strict=True):
+        rot, trans = errors(Ro, to, R, t)
+        assert rot < 1.0 and trans < 3.0, (rot, trans)
