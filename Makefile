@@ -11,6 +11,9 @@ TCMALLOC := $(firstword $(wildcard /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal
 # the fast allocator (measured: ~2x faster auto-encoder steps) and headless EGL rendering
 RUN := env PYOPENGL_PLATFORM=egl $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC))
 FAST := CSNAP_FAST=1 MPLBACKEND=Agg
+# pytest runs two workers (and two notebook kernels) at once on 2 cores: one thread each avoids the
+# OpenMP oversubscription that otherwise slows torch down many times
+ONE_THREAD := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 PORT ?= 8888
 
 .PHONY: setup system-packages lab test unit notebooks course weights bench lint clean-data
@@ -44,17 +47,17 @@ lab: setup
 	$(RUN) $(VENV)/bin/jupyter lab --notebook-dir=notebooks --ip=127.0.0.1 --port=$(PORT) --no-browser \
 	  $(if $(filter 0,$(shell id -u)),--allow-root)
 
-# unit tests, then tiny data + weights once, then every notebook, two at a time
+# tiny data + weights once (shared by the notebooks and the demo test), then the unit tests and every
+# notebook in one pytest run, two at a time
 test: setup
-	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 tests
-	$(FAST) $(RUN) $(PY) -m csnap_lib.train --preset tiny
-	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 notebooks
+	$(FAST) $(RUN) $(PY) -m csnap_lib.train --preset tiny --quick-eval 0
+	$(FAST) $(ONE_THREAD) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 tests notebooks
 
 unit: setup
-	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 tests
+	$(FAST) $(ONE_THREAD) $(RUN) $(PY) -m pytest -q -n 2 tests
 
 notebooks: setup
-	$(FAST) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 notebooks
+	$(FAST) $(ONE_THREAD) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 notebooks
 
 # execute every notebook in place in course mode, top to bottom, in order (outputs are committed)
 course: setup

@@ -80,7 +80,7 @@ def bench_network(repeat: int = 30) -> dict:
         rgb = torch.rand(1, 3, h, w, device=device)
         depth = 0.5 + torch.rand(1, 1, h, w, device=device)
         for name, m in ((f"network_ms_{w}x{h}", fast), (f"network_ms_{w}x{h}_unfolded", model)):
-            def step(m=m):
+            def step(m=m, rgb=rgb, depth=depth):
                 m(rgb, depth)
                 sync()
             with torch.no_grad(), centersnap.autocast_context(device):
@@ -109,11 +109,63 @@ def bench_network(repeat: int = 30) -> dict:
     return figures
 
 
+def bench_ae(repeat: int = 10) -> dict:
+    """One training step of the course's shape auto-encoder (notebook 04) and its parts.
+
+    ``ae_train_step_s``: median time of forward, Chamfer loss, backward and Adam update at batch 32 with
+    1024 input points and the course decoder (``cfg.ae.n_out_points``) against 2048-point targets;
+    ``ae_chamfer_s`` the Chamfer distance alone (forward + backward) and ``ae_chamfer_dense_s`` the same
+    with autograd through the full distance matrix (``cdist`` + ``min``), for comparison;
+    ``ae_encode_ms_per_shape`` the eval-mode encoder. ``tcmalloc`` says whether it was preloaded.
+    """
+    import os
+
+    import torch
+
+    from csnap_lib.config import preset
+    from csnap_lib.losses import chamfer_distance
+    from csnap_lib.models.autoencoder import build_autoencoder
+
+    cfg = preset("course").ae
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(32, 2048, 3, generator=g) - 0.5  # (32, 2048, 3)
+    inp = target[:, :1024].clone()  # (32, 1024, 3)
+    torch.manual_seed(0)
+    model = build_autoencoder(cfg)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    def step():
+        loss = chamfer_distance(model(inp), target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    pred = (target[:, : cfg.n_out_points] + 0.01).requires_grad_()
+
+    def chamfer():
+        chamfer_distance(pred, target).backward()
+
+    def chamfer_dense():
+        d = torch.cdist(pred, target) ** 2  # (32, n_out, 2048), in the autograd graph
+        (d.min(dim=2).values.mean(1) + d.min(dim=1).values.mean(1)).mean().backward()
+
+    figures = {"ae_train_step_s": round(timeit(step, repeat=repeat, warmup=2), 3),
+               "ae_chamfer_s": round(timeit(chamfer, repeat=repeat, warmup=2), 3),
+               "ae_chamfer_dense_s": round(timeit(chamfer_dense, repeat=max(3, repeat // 2), warmup=1), 3)}
+    model.eval()
+    with torch.no_grad():
+        figures["ae_encode_ms_per_shape"] = round(1e3 * timeit(lambda: model.encode(inp), repeat=repeat) / 32, 2)
+    figures["ae_params"] = sum(p.numel() for p in model.parameters())
+    figures["tcmalloc"] = "tcmalloc" in os.environ.get("LD_PRELOAD", "")
+    return figures
+
+
 # (insert new benchmark functions above this line)
 
 BENCHES: dict = {
     "render": bench_render,
     "network": bench_network,
+    "ae": bench_ae,
     # (insert new registry entries above this line)
 }
 

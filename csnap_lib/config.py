@@ -65,9 +65,9 @@ class AEConfig:
     latent_dim: int = 128
     n_in_points: int = 1024  # random subset of the 2048-point ground truth fed to the encoder
     n_out_points: int = 1024  # decoder output (the official code outputs 2048)
-    batch_size: int = 32
-    lr: float = 1e-3
-    steps: int = 900
+    batch_size: int = 16
+    lr: float = 1e-3  # Adam; warm-up over steps/50, then cosine to 1 % (train.cosine_lr)
+    steps: int = 1800
     jitter: float = 0.01  # std of the per-point jitter augmentation (unit-diagonal units)
     seed: int = 0
 
@@ -83,9 +83,9 @@ class NetConfig:
     batch_size: int = 8
     lr: float = 1e-3
     warmup_steps: int = 200
-    epochs: int = 12
+    epochs: int = 5
     patience: int = 4  # early stopping on the validation loss
-    num_workers: int = 2
+    num_workers: int = 0  # data in the training process: on 2 cores, loader workers slow torch down (OpenMP)
     heatmap_sigma_scale: float = 0.25  # sigma (px) = this x projected object diameter (px)
     mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value
     peak_threshold: float = 0.3  # inference: heatmap peaks above this value
@@ -93,6 +93,16 @@ class NetConfig:
     lambda_o3d: float = 1.0
     lambda_depth: float = 1.0
     lambda_sem: float = 1.0
+    heatmap_mode: str = "scale"  # "scale" (paper: sigma from object size) or "mask_cov" (official code)
+    heatmap_min_sigma_px: float = 6.0  # floor on the scale-based sigma, so every peak survives the grid
+    min_visible_pixels: int = 30  # fewer visible pixels -> no peak (given at 320x240, scaled with area)
+    max_peaks: int = 20  # inference: at most this many detections per image
+    latent_unit: float = 0.0  # loss units of the 141 channels (errors are measured in these, Huber delta 1);
+    # latent 0 = automatic: a tenth of the spread of the auto-encoder's codes (targets.latent_unit)
+    rotation_unit: float = 0.1
+    translation_unit_m: float = 0.01
+    scale_unit_m: float = 0.01
+    depth_unit_m: float = 0.01  # loss unit of the auxiliary depth
     seed: int = 0
 
 

@@ -37,15 +37,20 @@ def _grad_mag(d: np.ndarray) -> np.ndarray:
     return np.hypot(gx, gy) * 0.125
 
 
-def _interp_matrix(n_out: int, n_in: int) -> np.ndarray:
-    """(n_out, n_in) bilinear interpolation weights (pixel-centre aligned, edges clamped)."""
-    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
-    i0 = np.floor(x).astype(int)
-    i1 = np.minimum(i0 + 1, n_in - 1)
-    w = np.zeros((n_out, n_in), np.float32)
-    w[np.arange(n_out), i0] += 1 - (x - i0)
-    w[np.arange(n_out), i1] += x - i0
-    return w
+def _upsample_bilinear(grid: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Bilinear upsampling of a small (gh, gw) grid to (h, w), pixel-centre aligned, edges clamped.
+
+    Written with indexing only: a BLAS call here costs milliseconds of thread wake-up on a busy CPU.
+    """
+    def axis(n_out, n_in):
+        x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+        i0 = np.floor(x).astype(int)
+        return i0, np.minimum(i0 + 1, n_in - 1), (x - i0).astype(np.float32)
+
+    r0, r1, wr = axis(h, grid.shape[0])
+    c0, c1, wc = axis(w, grid.shape[1])
+    rows = grid[r0] * (1 - wr)[:, None] + grid[r1] * wr[:, None]  # (h, gw)
+    return rows[:, c0] * (1 - wc) + rows[:, c1] * wc  # (h, w)
 
 
 def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +110,7 @@ def add_depth_noise(depth, rng: np.random.Generator, strength: float = 1.0) -> n
     # 4. correlated Gaussian noise
     gh, gw = max(2, h // 40), max(2, w // 40)
     grid = rng.normal(0.0, 0.05 * UNIT_M * strength, size=(gh, gw)).astype(np.float32)
-    noise = _interp_matrix(h, gh) @ grid @ _interp_matrix(w, gw).T  # bilinear upsampling to (H, W)
+    noise = _upsample_bilinear(grid, h, w)  # (H, W)
     valid = d > 0
     d[valid] += noise[valid]
     d[d < 0] = 0.0

@@ -119,3 +119,31 @@ def image_grid(images, titles=None, cols: int = 4, size: float = 3.0):
                 ax.set_title(titles[k], fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def draw_predictions(rgb, detections, K, scene: dict | None = None, ax=None, title: str | None = None,
+                     axes_len: float | None = 0.5):
+    """Predicted 3D boxes and axes (solid, class colours) over the image, with the ground truth (dashed white)
+    when ``scene`` is given (notebook 08). ``detections`` are ``inference.Detection`` records."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 4.5))
+    ax.imshow(rgb)
+    h, w = np.asarray(rgb).shape[:2]
+    if scene is not None:
+        for i, cid in enumerate(scene["class_ids"]):
+            if cid > 0:
+                draw_box(ax, scene["T_cam_obj"][i], scene["scales"][i], scene["sizes"][i], K, color="white",
+                         lw=1.0, ls="--", axes_len=None)
+    for d in detections:
+        T = geometry.make_pose(d.R, d.t)
+        draw_box(ax, T, d.s, d.size, K, color=CLASS_COLORS[d.class_id], axes_len=axes_len,
+                 label=f"{d.class_name} {d.score:.2f}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.axis("off")
+    if title:
+        ax.set_title(title)
+    return ax
+

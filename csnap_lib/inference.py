@@ -1,0 +1,457 @@
+"""From output maps to objects: peaks, the vectors under them, SVD+ and the class (notebooks ``05``-``06``).
+
+Paper Sec. III-E: "we perform peak detection [...] on the heatmap output to get detected centerpoints for each
+object [...] We perform non-maximum suppression on the detected heatmap maximas using a 3x3 max-pooling [...]
+Lastly, we directly sample the object-centric 3D parameter map of each object [...] at the predicted center
+location." The primitives here do exactly that on the stride-8 maps of ``models.centersnap``:
+
+* :func:`extract_peaks` -- cells that equal the maximum of their 3x3 neighbourhood and exceed a threshold;
+* :func:`read_vectors` -- the 141-D vector (or any map's channels) at each peak cell;
+* :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`), translation, scale;
+* :func:`peak_classes` -- the category from the semantic head at each peak.
+
+Paper vs. code: the official inference (``inference/inference_real.py``) runs skimage ``peak_local_max`` on a
+full-resolution heatmap (a 21x21 window, threshold 0.5, peaks sorted by distance to the image corner) and uses
+the 9 rotation numbers as they are, with no SVD. The course follows the paper: 3x3 max-pool NMS on the
+stride-8 heatmap, peaks sorted by score, SVD+ on the rotation.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
+
+
+def _as_2d_tensor(x, name: str) -> torch.Tensor:
+    t = torch.as_tensor(x).detach()
+    while t.ndim > 2 and t.shape[0] == 1:
+        t = t[0]
+    if t.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D map (h, w) (or with leading 1-sized axes), got {tuple(t.shape)}")
+    if not torch.is_floating_point(t):
+        t = t.float()
+    return t.float().cpu()
+
+
+def _as_chw(x, name: str) -> torch.Tensor:
+    t = torch.as_tensor(x).detach()
+    if t.ndim == 4 and t.shape[0] == 1:
+        t = t[0]
+    if t.ndim != 3:
+        raise ValueError(f"{name}: expected a map (C, h, w) (or (1, C, h, w)), got {tuple(t.shape)}")
+    return t.float().cpu()
+
+
+def cell_to_pixel(rows, cols, stride: int = 8) -> np.ndarray:
+    """Pixel ``(u, v)`` of cell centres ``(rows, cols)`` at ``stride``: ``u = stride * col + (stride - 1) / 2``.
+
+    Returns ``(K, 2)`` (notebook 05); the inverse of the cell geometry of ``targets.cell_centres``.
+    """
+    r = np.asarray(rows, dtype=np.float64).reshape(-1)
+    c = np.asarray(cols, dtype=np.float64).reshape(-1)
+    off = (stride - 1) / 2.0
+    return np.stack([stride * c + off, stride * r + off], axis=-1)
+
+
+def extract_peaks(heatmap, threshold: float = 0.3, nms_kernel: int = 3, max_peaks: int = 100) -> list:
+    """Peaks of a heatmap ``(h, w)``: list of ``(row, col, score)`` sorted by score, highest first (notebook 05).
+
+    A cell is a peak when it equals the maximum over its ``nms_kernel x nms_kernel`` neighbourhood (max-pool
+    non-maximum suppression, cells outside the map do not count) and its value is strictly above
+    ``threshold``. Plateaus (equal neighbours) keep one cell: a peak within the kernel radius of a
+    higher-ranked kept peak is dropped. At most ``max_peaks`` peaks are returned. Accepts numpy or torch,
+    optionally with leading axes of size 1.
+    """
+    if nms_kernel < 1 or nms_kernel % 2 == 0:
+        raise ValueError(f"nms_kernel must be a positive odd number, got {nms_kernel}")
+    if max_peaks < 1:
+        raise ValueError(f"max_peaks must be >= 1, got {max_peaks}")
+    h = _as_2d_tensor(heatmap, "heatmap")
+    if not torch.isfinite(h).all():
+        raise ValueError("extract_peaks: heatmap contains NaN or inf")
+    hmax = F.max_pool2d(h[None, None], nms_kernel, stride=1, padding=nms_kernel // 2)[0, 0]  # (h, w)
+    keep = (h == hmax) & (h > threshold)
+    rows, cols = torch.nonzero(keep, as_tuple=True)
+    scores = h[rows, cols]
+    order = torch.argsort(scores, descending=True, stable=True)
+    radius = nms_kernel // 2
+    peaks: list = []
+    for i in order.tolist():
+        r, c = int(rows[i]), int(cols[i])
+        if any(abs(r - pr) <= radius and abs(c - pc) <= radius for pr, pc, _ in peaks):
+            continue  # a plateau neighbour of a kept peak
+        peaks.append((r, c, float(scores[i])))
+        if len(peaks) >= max_peaks:
+            break
+    return peaks
+
+
+def _peak_index(peaks, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    rc = [(int(p[0]), int(p[1])) for p in peaks]
+    for r, c in rc:
+        if not (0 <= r < h and 0 <= c < w):
+            raise ValueError(f"peak ({r}, {c}) lies outside the {h}x{w} map")
+    rows = torch.tensor([r for r, _ in rc], dtype=torch.long)
+    cols = torch.tensor([c for _, c in rc], dtype=torch.long)
+    return rows, cols
+
+
+def read_vectors(maps, peaks) -> np.ndarray:
+    """The channels of ``maps`` ``(C, h, w)`` at each peak cell: ``(K, C)`` float32 (notebook 06).
+
+    ``peaks`` are ``(row, col, ...)`` tuples as :func:`extract_peaks` returns; nearest cell, no interpolation.
+    """
+    m = _as_chw(maps, "maps")
+    rows, cols = _peak_index(peaks, m.shape[1], m.shape[2])
+    return m[:, rows, cols].T.contiguous().numpy()  # (K, C)
+
+
+def svd_plus_torch(M: torch.Tensor) -> torch.Tensor:
+    r"""The paper's SVD+: the rotation nearest to each 3x3 matrix ``(..., 3, 3)`` (notebook 06).
+
+    .. math:: \operatorname{SVD}^+(M) = U \operatorname{diag}(1, 1, \det(U V^T)) V^T, \quad M = U \Sigma V^T
+
+    Computed in float32 (float64 stays float64); the same as ``geometry.svd_plus`` in numpy.
+    """
+    M = torch.as_tensor(M)
+    if M.ndim < 2 or M.shape[-2:] != (3, 3):
+        raise ValueError(f"svd_plus_torch: expected (..., 3, 3), got {tuple(M.shape)}")
+    if M.dtype != torch.float64:
+        M = M.float()
+    if not torch.isfinite(M).all():
+        raise ValueError("svd_plus_torch: input contains NaN or inf")
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.ones(M.shape[:-1], dtype=M.dtype, device=M.device)  # (..., 3)
+    D[..., 2] = d
+    return (U * D.unsqueeze(-2)) @ Vh  # U diag(D) V^T
+
+
+def split_params(vec) -> tuple:
+    """Split 141-D vectors ``(..., 141)`` into ``(code (..., 128), R (..., 3, 3), t (..., 3), s (...))`` (notebook 06).
+
+    ``R`` is the SVD+ projection of the 9 rotation numbers (row-major). Numpy in, numpy out; torch in, torch out.
+    """
+    is_numpy = not isinstance(vec, torch.Tensor)
+    v = torch.as_tensor(np.asarray(vec) if is_numpy else vec)
+    if v.shape[-1:] != (PARAM_DIM,):
+        raise ValueError(f"split_params: expected vectors (..., {PARAM_DIM}), got {tuple(v.shape)}")
+    if v.dtype != torch.float64:
+        v = v.float()
+    code = v[..., LATENT]
+    R = svd_plus_torch(v[..., ROTATION].reshape(*v.shape[:-1], 3, 3))  # (..., 3, 3) row-major
+    t = v[..., TRANSLATION]
+    s = v[..., SCALE][..., 0]
+    out = (code, R, t, s)
+    return tuple(x.detach().cpu().numpy() for x in out) if is_numpy else out
+
+
+def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Class id and probability at each peak from the semantic logits ``(7, h, w)`` (notebook 06).
+
+    ``(class_ids (K,) int64, scores (K,) float32)``: softmax over the 7 classes at the peak cell, then the most
+    likely class -- among the 6 categories when ``exclude_background`` (a detected centre is an object; its
+    background probability is then simply not considered).
+    """
+    logits = _as_chw(semantic_logits, "semantic_logits")
+    if not peaks:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32)
+    rows, cols = _peak_index(peaks, logits.shape[1], logits.shape[2])
+    prob = torch.softmax(logits[:, rows, cols].T, dim=1)  # (K, 7)
+    start = 1 if exclude_background else 0
+    score, idx = prob[:, start:].max(dim=1)
+    return (idx + start).numpy().astype(np.int64), score.numpy().astype(np.float32)
+
+
+# ---- full prediction ---------------------------------------------------------------------------------
+# ``predict`` (paper Sec. III-E; notebook 08): one forward pass, peaks, and at each peak the class, score,
+# rotation (SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
+# auto-encoder; the points put in the camera frame (p_cam = R (s p) + t); the object's 3D box and size from the
+# decoded points and the scale.
+
+
+
+@dataclass
+class Detection:
+    """One detected object (a plain record; all arrays numpy, metres, camera frame) (notebook 08).
+
+    ``class_id``/``class_name`` (NOCS ids, from the semantic head), ``score`` (heatmap peak value),
+    ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation after SVD+, ``t`` (3,)
+    translation (m), ``s`` metric scale (bounding-box diagonal, m), ``code`` (128,) shape code,
+    ``points_canon`` (P, 3) decoded canonical points, ``points_cam`` (P, 3) the same in the camera frame,
+    ``size`` (3,) canonical box extents ``2 max |p|`` (the NOCS convention), ``box_cam`` (8, 3) box corners in
+    the camera frame. ``sRT`` is the 4x4 ``[[s R, t], [0, 1]]`` the NOCS evaluation expects.
+    """
+
+    class_id: int
+    class_name: str
+    score: float
+    class_score: float
+    pixel: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    code: np.ndarray
+    points_canon: np.ndarray
+    points_cam: np.ndarray
+    size: np.ndarray
+    box_cam: np.ndarray
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def sRT(self) -> np.ndarray:
+        from csnap_lib import geometry
+
+        return geometry.sim3(self.R, self.t, max(float(self.s), 1e-6))
+
+    @property
+    def metric_size(self) -> np.ndarray:
+        """Box extents in metres (``s * size``)."""
+        return float(self.s) * self.size
+
+
+def check_rgbd(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate and normalise ``predict``'s inputs; raise ``ValueError`` saying what is wrong (notebook 08).
+
+    ``rgb`` (H, W, 3) uint8; ``depth`` (H, W) float metres (NaN counts as missing and becomes 0); ``K`` 3x3.
+    """
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb: expected an (H, W, 3) image, got shape {rgb.shape}")
+    if rgb.dtype != np.uint8:
+        raise ValueError(f"rgb: expected dtype uint8 (0-255), got {rgb.dtype}; "
+                         "convert a float image in [0, 1] with (img * 255).round().astype(np.uint8)")
+    if depth.ndim != 2:
+        raise ValueError(f"depth: expected an (H, W) image, got shape {depth.shape}")
+    if depth.shape != rgb.shape[:2]:
+        raise ValueError(f"rgb {rgb.shape[:2]} and depth {depth.shape} have different sizes (H, W)")
+    if not np.issubdtype(depth.dtype, np.floating):
+        hint = " (it looks like millimetres: use depth.astype(np.float32) / 1000)" if np.issubdtype(depth.dtype, np.integer) else ""
+        raise ValueError(f"depth: expected float metres, got dtype {depth.dtype}{hint}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K: expected a 3x3 intrinsics matrix with positive focal lengths, got {K.tolist()}")
+    finite = np.isfinite(depth)
+    if not finite.any():
+        raise ValueError("depth: every pixel is NaN or inf -- there is no depth to work with")
+    depth = np.where(finite, depth, 0.0).astype(np.float32)
+    valid = depth > 0
+    if not valid.any():
+        raise ValueError("depth: every pixel is 0 (missing) -- there is no depth to work with")
+    if np.median(depth[valid]) > 20.0:
+        raise ValueError(f"depth: median {np.median(depth[valid]):.0f} looks like millimetres, not metres; "
+                         "divide by 1000 (depth_m = depth_mm.astype(np.float32) / 1000)")
+    if depth.min() < 0:
+        raise ValueError("depth: negative values; expected metres >= 0 (0 = missing)")
+    return rgb, depth, K
+
+
+def _resize(img: np.ndarray, h: int, w: int, nearest: bool) -> np.ndarray:
+    """Resize an (H, W[, C]) image to (h, w) (nearest for depth, area-like bilinear for colour)."""
+    H, W = img.shape[:2]
+    if (H, W) == (h, w):
+        return img
+    t = torch.from_numpy(np.ascontiguousarray(img)).float()
+    t = t.permute(2, 0, 1)[None] if t.ndim == 3 else t[None, None]  # (1, C, H, W)
+    out = F.interpolate(t, size=(h, w), mode="nearest" if nearest else "bilinear", align_corners=False,
+                        antialias=not nearest)
+    out = out[0].permute(1, 2, 0) if img.ndim == 3 else out[0, 0]
+    return out.round().clamp(0, 255).byte().numpy() if img.dtype == np.uint8 else out.numpy().astype(img.dtype)
+
+
+class Predictor:
+    """The trained network and shape decoder, ready to turn RGB-D images into :class:`Detection` lists.
+
+    ``Predictor(model, autoencoder, cfg)``; :meth:`from_cache` loads the cached weights of a preset.
+    The network runs at the resolution it was trained at (``cfg.image_size``): other image sizes are resized
+    to it, with the intrinsics scaled the same way, and the detections are reported in the input's pixels.
+    """
+
+    def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None):
+        from csnap_lib.models.centersnap import default_device
+
+        self.device = torch.device(device) if device is not None else default_device()
+        self.model = model.to(self.device).eval()
+        self.autoencoder = autoencoder.to(self.device).eval()
+        self.cfg = cfg
+        self.threshold = cfg.net.peak_threshold if threshold is None else float(threshold)
+        self.timings: dict = {}
+
+    @classmethod
+    def from_cache(cls, cfg=None, **kwargs) -> "Predictor":
+        """Load the cached weights of ``cfg`` (default: ``preset()``); a clear error when they do not exist."""
+        from csnap_lib import train
+        from csnap_lib.config import preset
+
+        cfg = preset() if cfg is None else cfg
+        missing = [p for p in (train.ae_weights_path(cfg), train.net_weights_path(cfg)) if not p.exists()]
+        if missing:
+            raise FileNotFoundError(f"no trained weights for preset {cfg.name!r} ({missing[0].name} is missing); "
+                                    f"train them first with `make weights` (course) or "
+                                    f"`python -m csnap_lib.train --preset {cfg.name}`")
+        model = train.load_network(train.net_weights_path(cfg), cfg)[0]
+        ae = train.load_autoencoder(train.ae_weights_path(cfg), cfg)[0]
+        return cls(model, ae, cfg, **kwargs)
+
+    def network_input(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``rgb (1, 3, H, W)`` in [0, 1] and ``depth (1, 1, H, W)`` metres, channels_last, on the device."""
+        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().div_(255.0)
+        d = torch.from_numpy(depth)[None, None].float()
+        cl = torch.channels_last
+        return x.to(self.device).contiguous(memory_format=cl), d.to(self.device).contiguous(memory_format=cl)
+
+    @torch.no_grad()
+    def maps(self, rgb: np.ndarray, depth: np.ndarray) -> dict:
+        """The network's output maps for one validated image at the training resolution."""
+        from csnap_lib.models.centersnap import autocast_context
+
+        x, d = self.network_input(rgb, depth)
+        with autocast_context(self.device):
+            return self.model(x, d)
+
+    @torch.no_grad()
+    def __call__(self, rgb, depth, K) -> list:
+        """Detections of one RGB-D image (see :func:`predict`)."""
+        rgb, depth, K = check_rgbd(rgb, depth, K)
+        H, W = depth.shape
+        h, w = self.cfg.image_size
+        sx, sy = w / W, h / H
+        if (H, W) != (h, w):
+            rgb, depth = _resize(rgb, h, w, nearest=False), _resize(depth, h, w, nearest=True)
+        from csnap_lib import geometry
+
+        K_net = geometry.scale_intrinsics_xy(K, sx, sy)
+        K_train = geometry.intrinsics(w, h)
+        if abs(K_net[0, 0] / K_train[0, 0] - 1) > 0.05 or abs(K_net[1, 1] / K_train[1, 1] - 1) > 0.05:
+            warnings.warn(f"the camera's focal length ({K_net[0, 0]:.1f} px at {w}x{h}) differs from the training "
+                          f"camera's ({K_train[0, 0]:.1f} px): translations will be biased", stacklevel=2)
+        t0 = time.perf_counter()
+        out = self.maps(rgb, depth)
+        t1 = time.perf_counter()
+        dets = self.decode(out, scale_back=(1 / sx, 1 / sy))
+        t2 = time.perf_counter()
+        self.timings = {"network_ms": 1000 * (t1 - t0), "reconstruction_ms": 1000 * (t2 - t1)}
+        return dets
+
+    @torch.no_grad()
+    def decode(self, out: dict, scale_back=(1.0, 1.0)) -> list:
+        """Output maps -> detections: peaks, vectors, SVD+, classes, decoded and posed shapes."""
+        from csnap_lib import geometry
+
+        peaks = extract_peaks(out["heatmap"][0, 0], threshold=self.threshold)
+        if not peaks:
+            return []
+        vec = read_vectors(out["params"][0], peaks)  # (K, 141)
+        code, R, t, s = split_params(vec)
+        cls, cls_p = peak_classes(out["semantic"][0], peaks)
+        pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
+        pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks])
+        dets = []
+        for k, (row, col, score) in enumerate(peaks):
+            sk = float(max(s[k], 1e-4))
+            size = 2.0 * np.abs(pts[k]).max(axis=0)  # (3,) canonical extents, NOCS convention
+            pc = pts[k] @ (sk * R[k]).T + t[k]  # (P, 3) p_cam = R (s p) + t
+            box = geometry.box_corners(size) @ (sk * R[k]).T + t[k]
+            dets.append(Detection(
+                class_id=int(cls[k]), class_name=geometry.CLASS_NAMES[int(cls[k])], score=float(score),
+                class_score=float(cls_p[k]),
+                pixel=np.array([(pix[k, 0] + 0.5) * scale_back[0] - 0.5, (pix[k, 1] + 0.5) * scale_back[1] - 0.5]),
+                R=R[k].astype(np.float64), t=t[k].astype(np.float64), s=sk, code=code[k].astype(np.float32),
+                points_canon=pts[k], points_cam=pc.astype(np.float32), size=size.astype(np.float64),
+                box_cam=box, extras={"cell": (int(row), int(col))}))
+        return dets
+
+
+_PREDICTORS: dict = {}
+
+
+def predict(rgb, depth, K, predictor: "Predictor | None" = None, threshold: float | None = None) -> list:
+    """Single-shot detection, 6D pose, size and shape of every object in one RGB-D image (notebook 08).
+
+    ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float metres (0 or NaN = missing), ``K`` 3x3 intrinsics of this
+    image. Returns a list of :class:`Detection` sorted by score (empty when no object is found). Without a
+    ``predictor`` the cached weights of ``preset()`` are used (train them with ``make weights``).
+    """
+    if predictor is None:
+        from csnap_lib.config import preset
+
+        name = preset().name
+        if name not in _PREDICTORS:
+            _PREDICTORS[name] = Predictor.from_cache(preset())
+        predictor = _PREDICTORS[name]
+    if threshold is not None:
+        old, predictor.threshold = predictor.threshold, float(threshold)
+        try:
+            return predictor(rgb, depth, K)
+        finally:
+            predictor.threshold = old
+    return predictor(rgb, depth, K)
+
+
+def match_detections(dets: list, scene: dict, max_dist_m: float = 0.1) -> list:
+    """Greedy matching of detections to a scene's category objects by 3D centre distance and class.
+
+    Returns ``[(det_index, gt_index, distance_m), ...]``; detections are taken in score order and each
+    ground-truth object is used once.
+    """
+    gt = [i for i, c in enumerate(scene["class_ids"]) if c > 0]
+    used, pairs = set(), []
+    for k, d in enumerate(dets):
+        best, best_d = None, max_dist_m
+        for i in gt:
+            if i in used or int(scene["class_ids"][i]) != d.class_id:
+                continue
+            dist = float(np.linalg.norm(d.t - scene["T_cam_obj"][i][:3, 3]))
+            if dist < best_d:
+                best, best_d = i, dist
+        if best is not None:
+            used.add(best)
+            pairs.append((k, best, best_d))
+    return pairs
+
+
+def quick_evaluation(predictor: "Predictor", scenes, min_visible_pixels: int | None = None, progress=True) -> dict:
+    """Detection recall/precision and mean rotation/translation errors of matched detections (notebook 07).
+
+    A ground-truth object counts when it is a category object with at least ``min_visible_pixels`` visible
+    pixels (default ``cfg.net.min_visible_pixels`` scaled to the image size). Rotation errors follow the NOCS
+    symmetry rule (bottle, bowl, can; mugs with an invisible handle).
+    """
+    from tqdm.auto import tqdm
+
+    from csnap_lib import geometry
+    from csnap_lib.targets import min_pixels_at
+
+    n_gt = n_det = n_match = 0
+    rot, trans, scale = [], [], []
+    for scene in tqdm(scenes, desc="quick evaluation", disable=not progress, leave=False):
+        h, w = scene["depth"].shape
+        mv = min_pixels_at(predictor.cfg.net.min_visible_pixels if min_visible_pixels is None else min_visible_pixels, h, w)
+        dets = predictor(scene["rgb"], scene["depth"], scene["K"])
+        counted = [(i, c) for i, c in enumerate(scene["class_ids"]) if c > 0 and scene["visible_pixels"][i] >= mv]
+        n_gt += len(counted)
+        n_det += len(dets)
+        for k, i, dist in match_detections(dets, scene):
+            if scene["visible_pixels"][i] < mv:
+                continue
+            n_match += 1
+            sym = geometry.is_symmetric(int(scene["class_ids"][i]), bool(scene["handle_visible"][i]))
+            rot.append(geometry.rotation_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3], symmetric=sym))
+            trans.append(100 * dist)
+            scale.append(100 * abs(dets[k].s / scene["scales"][i] - 1))
+    return {"scenes": len(scenes), "objects": n_gt, "detections": n_det, "matched": n_match,
+            "recall": n_match / max(n_gt, 1), "precision": n_match / max(n_det, 1),
+            "rot_err_deg_mean": float(np.mean(rot)) if rot else float("nan"),
+            "rot_err_deg_median": float(np.median(rot)) if rot else float("nan"),
+            "trans_err_cm_mean": float(np.mean(trans)) if trans else float("nan"),
+            "scale_err_pct_mean": float(np.mean(scale)) if scale else float("nan")}
+

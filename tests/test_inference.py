@@ -1,0 +1,129 @@
+"""``inference.predict``: records, the empty case, bad inputs, resizing, and the demo command."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from csnap_lib import geometry, inference, paths
+from csnap_lib.config import preset
+from csnap_lib.models.autoencoder import build_autoencoder
+from csnap_lib.models.centersnap import CenterSnap
+from csnap_lib.targets import ROTATION, SCALE, TRANSLATION
+
+CFG = preset("tiny")
+SAMPLE = paths.sample_dir() / "course_test_00000.npz"
+
+
+def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2):
+    """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``."""
+    model = CenterSnap(CFG)
+    with torch.no_grad():
+        for head in (model.heatmap_head, model.params_head, model.semantic_head):
+            head.predictor.weight.zero_()
+            head.predictor.bias.zero_()
+        model.params_head.predictor.bias[ROTATION] = torch.eye(3).reshape(9) * 2.0  # SVD+ -> identity
+        model.params_head.predictor.bias[TRANSLATION] = torch.tensor(t)
+        model.params_head.predictor.bias[SCALE] = s
+        model.semantic_head.predictor.bias[4] = 5.0  # "can" everywhere
+    pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG)
+    if peak_cell is not None:
+        original = pred.maps
+
+        def maps(rgb, depth):
+            out = original(rgb, depth)
+            out["heatmap"][0, 0, peak_cell[0], peak_cell[1]] = 0.9
+            return out
+
+        pred.maps = maps
+    return pred
+
+
+def _rgbd(h=120, w=160):
+    rng = np.random.default_rng(0)
+    return (rng.uniform(0, 255, (h, w, 3))).astype(np.uint8), np.full((h, w), 1.0, np.float32)
+
+
+def test_no_objects_gives_an_empty_list():
+    rgb, depth = _rgbd()
+    assert inference.predict(rgb, depth, geometry.intrinsics(160, 120), predictor=_planted_predictor()) == []
+
+
+def test_a_planted_peak_becomes_a_documented_record():
+    rgb, depth = _rgbd()
+    pred = _planted_predictor(peak_cell=(7, 9))
+    dets = inference.predict(rgb, depth, geometry.intrinsics(160, 120), predictor=pred)
+    assert len(dets) == 1
+    d = dets[0]
+    assert d.class_name == "can" and d.class_id == 4 and np.isclose(d.score, 0.9)
+    assert geometry.is_rotation(d.R) and np.allclose(d.R, np.eye(3), atol=1e-5)
+    assert np.allclose(d.t, [0.05, -0.02, 0.9], atol=1e-4) and np.isclose(d.s, 0.2, atol=1e-4)
+    assert np.allclose(d.pixel, [9 * 8 + 3.5, 7 * 8 + 3.5])
+    assert d.points_canon.shape == (CFG.ae.n_out_points, 3) and d.code.shape == (128,)
+    assert np.allclose(d.points_cam, d.points_canon @ (d.s * d.R).T + d.t, atol=1e-5)
+    assert np.allclose(d.size, 2 * np.abs(d.points_canon).max(0))
+    assert np.allclose(d.sRT, geometry.sim3(d.R, d.t, d.s))
+    assert set(pred.timings) == {"network_ms", "reconstruction_ms"}
+    # another resolution: resized to the model's, the peak is reported in the input's pixels
+    rgb2, depth2 = _rgbd(240, 320)
+    d2 = inference.predict(rgb2, depth2, geometry.intrinsics(320, 240), predictor=pred)[0]
+    assert np.allclose(d2.pixel, (d.pixel + 0.5) * 2 - 0.5)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("mismatch", "different sizes"),
+    ("rgb_float", "uint8"),
+    ("depth_uint16", "millimetres"),
+    ("depth_mm", "millimetres"),
+    ("all_nan", "NaN"),
+    ("empty", "every pixel is 0"),
+    ("K", "3x3"),
+])
+def test_bad_input_is_refused_with_a_helpful_message(case, match):
+    rgb, depth = _rgbd()
+    K = geometry.intrinsics(160, 120)
+    if case == "mismatch":
+        depth = depth[:100]
+    elif case == "rgb_float":
+        rgb = rgb / 255.0
+    elif case == "depth_uint16":
+        depth = (depth * 1000).astype(np.uint16)
+    elif case == "depth_mm":
+        depth = depth * 1000
+    elif case == "all_nan":
+        depth = np.full_like(depth, np.nan)
+    elif case == "empty":
+        depth = np.zeros_like(depth)
+    elif case == "K":
+        K = np.eye(4)
+    with pytest.raises(ValueError, match=match):
+        inference.predict(rgb, depth, K, predictor=_planted_predictor())
+
+
+def test_nan_depth_counts_as_missing():
+    rgb, depth = _rgbd()
+    depth[:10] = np.nan
+    _, clean, _ = inference.check_rgbd(rgb, depth, geometry.intrinsics(160, 120))
+    assert np.all(clean[:10] == 0) and np.all(clean[10:] == 1)
+
+
+def test_demo_explains_missing_weights(tmp_path):
+    env = dict(os.environ, CSNAP_DATA=str(tmp_path / "empty"))
+    done = subprocess.run([sys.executable, "-m", "csnap_lib", "demo", str(SAMPLE), "--out", str(tmp_path / "r.png"),
+                           "--preset", "tiny"], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "make weights" in done.stderr
+
+
+def test_demo_runs_on_the_committed_sample_with_tiny_weights(tmp_path):
+    from csnap_lib import train
+
+    if not train.net_weights_path(CFG).exists():
+        pytest.skip("tiny weights are trained by `make test` before the notebooks; run it once")
+    out = tmp_path / "result.png"
+    done = subprocess.run([sys.executable, "-m", "csnap_lib", "demo", str(SAMPLE), "--out", str(out),
+                           "--preset", "tiny"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert out.stat().st_size > 10_000 and "wrote" in done.stdout

@@ -1,0 +1,93 @@
+"""Joint training of the network: losses fall, resume is exact, data-parallel ranks stay in sync."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csnap_lib import train
+from csnap_lib.config import preset
+
+# a small variant of the tiny preset: 8 training scenes, 4 validation scenes
+SMALL = preset("tiny").replace(data={"n_train": 8, "n_val": 4, "n_test": 4},
+                               net={"batch_size": 4, "warmup_steps": 2, "num_workers": 0, "patience": 100})
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """One temporary data root for the module (scenes and the tiny auto-encoder are made once)."""
+    root = tmp_path_factory.mktemp("data")
+    old = os.environ.get("CSNAP_DATA")
+    os.environ["CSNAP_DATA"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("CSNAP_DATA", None)
+    else:
+        os.environ["CSNAP_DATA"] = old
+
+
+def test_training_lowers_every_loss_term(data_root, tmp_path):
+    cfg = SMALL.replace(net={"epochs": 12, "lr": 1e-3})
+    _, hist = train.train_network(cfg, checkpoint_path=tmp_path / "ck.pt", weights_path=tmp_path / "w.pt",
+                                  progress=False)
+    terms = [k for k in hist if k.startswith("train_")]
+    assert {"train_heatmap", "train_o3d", "train_depth", "train_semantic", "train_rotation"} <= set(terms)
+    for k in terms:
+        first, last = hist[k][0], min(hist[k][-3:])
+        assert last < first, f"{k} did not fall: {first:.4f} -> {last:.4f}"
+    assert (tmp_path / "w.pt").exists() and not (tmp_path / "ck.pt").exists()
+    model, payload = train.load_network(tmp_path / "w.pt")
+    assert payload["image_size"] == [120, 160]
+
+
+def test_resume_continues_with_identical_state(data_root, tmp_path):
+    cfg = SMALL.replace(net={"epochs": 3})
+    full, hist_full = train.train_network(cfg, checkpoint_path=tmp_path / "a.ck", weights_path=tmp_path / "a.pt",
+                                          progress=False)
+    # interrupted after one epoch, then resumed
+    train.train_network(cfg, checkpoint_path=tmp_path / "b.ck", weights_path=tmp_path / "b.pt",
+                        stop_after_epochs=1, progress=False)
+    ck = train.load_checkpoint(tmp_path / "b.ck")
+    assert ck["state"]["epoch"] == 1 and ck["state"]["step"] == 2
+    resumed, hist_resumed = train.train_network(cfg, checkpoint_path=tmp_path / "b.ck",
+                                                weights_path=tmp_path / "b.pt", progress=False)
+    assert hist_resumed["step"] == hist_full["step"]
+    assert np.allclose(hist_resumed["train_total"], hist_full["train_total"], rtol=1e-5)
+    a, b = full.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
+    cfg = SMALL.replace(net={"epochs": 2})
+    train.train_network(cfg, checkpoint_path=tmp_path / "c.ck", weights_path=tmp_path / "c.pt",
+                        stop_after_epochs=1, progress=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        train.train_network(cfg.replace(net={"lr": 5e-4}), checkpoint_path=tmp_path / "c.ck",
+                            weights_path=tmp_path / "c2.pt", progress=False)
+    with pytest.raises(ValueError, match="not a CenterSnap network"):
+        train.load_network(train.ae_weights_path(preset("tiny")))
+
+
+def test_color_jitter_keeps_the_image_plausible(rng):
+    img = (rng.uniform(0, 255, size=(24, 32, 3))).astype(np.uint8)
+    out = train.color_jitter(img, rng)
+    assert out.dtype == np.uint8 and out.shape == img.shape
+    assert 0 < np.abs(out.astype(int) - img).mean() < 80
+    assert np.array_equal(train.color_jitter(img, np.random.default_rng(3), strength=0.0), img)
+
+
+def test_data_parallel_ranks_stay_in_sync(data_root, tmp_path):
+    """Two CPU processes under torchrun (gloo): after training, every parameter is identical on both."""
+    torchrun = Path(sys.executable).with_name("torchrun")
+    env = dict(os.environ, CSNAP_DATA=str(data_root), OMP_NUM_THREADS="1")
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "csnap_lib.train", "--preset", "tiny",
+           "--only", "ae", "net", "--epochs", "1", "--max-steps", "3", "--quick-eval", "0",
+           "--sync-report", str(tmp_path / "sync")]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sums = [(tmp_path / "sync" / f"rank{r}.txt").read_text() for r in range(2)]
+    assert sums[0] == sums[1] and len(sums[0].strip()) == 64
