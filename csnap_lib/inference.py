@@ -262,8 +262,10 @@ def _resize(img: np.ndarray, h: int, w: int, nearest: bool) -> np.ndarray:
         return img
     t = torch.from_numpy(np.ascontiguousarray(img)).float()
     t = t.permute(2, 0, 1)[None] if t.ndim == 3 else t[None, None]  # (1, C, H, W)
-    out = F.interpolate(t, size=(h, w), mode="nearest" if nearest else "bilinear", align_corners=False,
-                        antialias=not nearest)
+    if nearest:
+        out = F.interpolate(t, size=(h, w), mode="nearest-exact")
+    else:
+        out = F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
     out = out[0].permute(1, 2, 0) if img.ndim == 3 else out[0, 0]
     return out.round().clamp(0, 255).byte().numpy() if img.dtype == np.uint8 else out.numpy().astype(img.dtype)
 

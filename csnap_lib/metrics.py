@@ -544,7 +544,10 @@ def nocs_map(results: Sequence[Mapping], degree_thresholds, shift_thresholds, io
     pose_acc = np.zeros((NUM_CLASSES + 1, n_d, n_s))
     for c in range(1, NUM_CLASSES):
         iou_aps[c], iou_acc[c] = _ap_table(iou_tp[c], iou_scores[c], iou_ngt[c], (n_t,))
-        pose_aps[c], pose_acc[c] = _ap_table(pose_tp[c], pose_scores[c], pose_ngt[c], (n_d, n_s))
+        if iou_ngt[c] > 0 and pose_ngt[c] == 0:  # ground truth, none matched at iou_pose_thres: AP 0 (as OD)
+            pose_aps[c], pose_acc[c] = np.zeros((n_d, n_s)), np.full((n_d, n_s), np.nan)
+        else:
+            pose_aps[c], pose_acc[c] = _ap_table(pose_tp[c], pose_scores[c], pose_ngt[c], (n_d, n_s))
     for table in (iou_aps, iou_acc, pose_aps, pose_acc):
         table[-1] = _nanmean_rows(table[1:-1])
     return iou_aps, pose_aps, iou_acc, pose_acc

@@ -405,7 +405,13 @@ def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult):
         out["R"], out["t"], out["refine"] = R, t, result
         return out
     if dataclasses.is_dataclass(det) and not isinstance(det, type):
-        return dataclasses.replace(det, R=R, t=t)
+        names = {f.name for f in dataclasses.fields(det)}
+        moved = {}  # keep the derived camera-frame fields of a Detection in step with the new pose
+        if "points_cam" in names:
+            moved["points_cam"] = geometry.canonical_to_camera(det.points_canon, R, t, det.s).astype(np.float32)
+        if "box_cam" in names and "size" in names:
+            moved["box_cam"] = geometry.canonical_to_camera(geometry.box_corners(det.size), R, t, det.s)
+        return dataclasses.replace(det, R=R, t=t, **moved)
     out = copy.copy(det)
     out.R, out.t = R, t
     return out

@@ -35,6 +35,15 @@ def synthetic_clouds(n_points=512, seed=0):
     return np.stack([sphere, box, cyl]).astype(np.float32)
 
 
+def plate_and_rod(n_points=512, seed=0):
+    """Two very different clouds (a flat square plate and a thin upright rod): (2, n_points, 3) float32."""
+    rng = np.random.default_rng(seed)
+    plate = np.stack([rng.uniform(-0.35, 0.35, n_points), np.zeros(n_points), rng.uniform(-0.35, 0.35, n_points)], 1)
+    t = rng.uniform(0, 2 * np.pi, n_points)
+    rod = np.stack([0.05 * np.cos(t), rng.uniform(-0.45, 0.45, n_points), 0.05 * np.sin(t)], 1)
+    return np.stack([plate, rod]).astype(np.float32)
+
+
 def _small_cfg(**ae):
     base = dict(n_in_points=128, n_out_points=128, batch_size=2, steps=6, lr=1e-3, jitter=0.0, seed=0)
     base.update(ae)
@@ -76,26 +85,37 @@ def test_max_pool_linear_equals_plain_max_pool_values_and_gradients():
         torch.testing.assert_close(a, b)
 
 
-def test_batchnorm_variant_runs_and_differs_in_layout_only():
+def test_fast_max_pool_gives_the_same_codes_as_the_plain_layers():
+    torch.manual_seed(0)
+    enc = PointNetEncoder(latent_dim=32)
+    x = torch.as_tensor(synthetic_clouds(300))
+    f = enc.point_features(x)  # (3, 300, 256)
+    plain = enc.fc(enc.mlp3(f).max(dim=1).values)  # what the layers compute without max_pool_linear
+    torch.testing.assert_close(enc(x), plain, rtol=1e-5, atol=1e-5)
+
+
+def test_batchnorm_variant_trains_and_is_recorded():
     torch.manual_seed(0)
     model = PointCloudAE(latent_dim=16, n_out_points=32, batch_norm=True)
     x = torch.rand(4, 64, 3) - 0.5
     chamfer_distance(model(x), x).backward()
-    assert model.hparams()["batch_norm"] is True
+    assert model.encoder.mlp1.net[0].weight.grad is not None
+    assert model.hparams() == {"latent_dim": 16, "n_out_points": 32, "batch_norm": True}
+    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())
 
 
 def test_small_autoencoder_overfits_two_shapes():
-    points = synthetic_clouds(512)[:2]  # sphere and box
-    cfg = _small_cfg(n_in_points=256, n_out_points=256, batch_size=2, steps=60, lr=1e-3)
+    points = plate_and_rod(512)
+    cfg = _small_cfg(n_in_points=256, n_out_points=256, batch_size=2, steps=100, lr=1e-3)
     model, hist = train.train_autoencoder(cfg, points=points, checkpoint_every=0, progress=False)
     first, last = np.mean(hist["loss"][:3]), np.mean(hist["loss"][-10:])
     assert last < first / 10, (first, last)
-    # the two reconstructions are told apart: each is closer to its own shape than to the other
+    # the code is used: each reconstruction is far closer to its own shape than to the other one
     recon = torch.as_tensor(decode_codes(model, encode_bank(model, points)))
     gt = torch.as_tensor(points)
     own = chamfer_distance(recon, gt, reduction="none")
     swapped = chamfer_distance(recon, gt.flip(0), reduction="none")
-    assert torch.all(own < swapped)
+    assert torch.all(own < swapped / 2), (own, swapped)
 
 
 def test_training_batch_is_a_random_subset_of_the_target():

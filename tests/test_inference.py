@@ -59,11 +59,13 @@ def test_a_planted_peak_becomes_a_documented_record():
     assert len(dets) == 1
     d = dets[0]
     assert d.class_name == "can" and d.class_id == 4 and np.isclose(d.score, 0.9)
-    assert geometry.is_rotation(d.R) and np.allclose(d.R, np.eye(3), atol=1e-5)
-    assert np.allclose(d.t, [0.05, -0.02, 0.9], atol=1e-4) and np.isclose(d.s, 0.2, atol=1e-4)
+    assert geometry.is_rotation(d.R) and np.allclose(d.R, np.eye(3), atol=1e-3)
+    # bf16 autocast (on CPUs with native bf16) rounds the outputs to ~3 significant digits
+    assert np.allclose(d.t, [0.05, -0.02, 0.9], atol=5e-3) and np.isclose(d.s, 0.2, atol=2e-3)
     assert np.allclose(d.pixel, [9 * 8 + 3.5, 7 * 8 + 3.5])
     assert d.points_canon.shape == (CFG.ae.n_out_points, 3) and d.code.shape == (128,)
     assert np.allclose(d.points_cam, d.points_canon @ (d.s * d.R).T + d.t, atol=1e-5)
+    assert np.allclose(d.box_cam, geometry.box_corners(d.size) @ (d.s * d.R).T + d.t, atol=1e-6)
     assert np.allclose(d.size, 2 * np.abs(d.points_canon).max(0))
     assert np.allclose(d.sRT, geometry.sim3(d.R, d.t, d.s))
     assert set(pred.timings) == {"network_ms", "reconstruction_ms"}

@@ -409,3 +409,15 @@ def test_chamfer_per_category():
         M.chamfer_per_category(pred, gt[:2], [1, 1, 6])
     with pytest.raises(ValueError, match="background"):
         M.chamfer_per_category(pred, gt, [1, 0, 6])
+
+
+def test_a_class_with_ground_truth_but_no_iou_match_has_pose_ap_0():
+    """As object-deformnet: a class whose ground truth is never matched at IoU 0.1 scores pose AP 0, not NaN."""
+    size = np.array([0.5, 0.7, 0.5]) / np.linalg.norm([0.5, 0.7, 0.5])
+    gt = [G.sim3(np.eye(3), [0, 0, 1.0], 0.2), G.sim3(np.eye(3), [0.3, 0, 1.0], 0.3)]
+    r = {"gt_class_ids": np.array([1, 5]), "gt_RTs": np.array(gt), "gt_scales": np.array([size, size]),
+         "gt_handle_visibility": np.ones(2), "pred_class_ids": np.array([1, 5]),
+         "pred_RTs": np.array([G.sim3(np.eye(3), [-0.5, 0, 1.0], 0.2), gt[1]]),
+         "pred_scales": np.array([size, size]), "pred_scores": np.array([0.9, 0.8])}
+    _, pose_aps, _, _ = M.nocs_map([r], [5], [5], [0.1, 0.5], progress=False)
+    assert np.all(pose_aps[1] == 0) and np.allclose(pose_aps[-1], 0.5)
