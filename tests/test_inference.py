@@ -129,3 +129,17 @@ def test_demo_runs_on_the_committed_sample_with_tiny_weights(tmp_path):
                            "--preset", "tiny"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert out.stat().st_size > 10_000 and "wrote" in done.stdout
+
+
+def test_reconstruction_views_are_offline_and_static():
+    from csnap_lib import dataset
+    from csnap_lib.viz import scene3d
+
+    scene = dataset.load_scene(SAMPLE)
+    rgb, depth = _rgbd()
+    dets = inference.predict(rgb, depth, geometry.intrinsics(160, 120), predictor=_planted_predictor(peak_cell=(7, 9)))
+    html = scene3d.meshcat_html(dets, scene)
+    assert html.count("fetch(\"data:application/octet-binary;base64,") == len(dets) + int((scene["class_ids"] > 0).sum()) + 2
+    assert "src=\"http" not in html and "<link" not in html  # no external scripts or stylesheets: works offline
+    fig = scene3d.plot_reconstruction(dets, scene=scene)
+    assert len(fig.axes) == 2

@@ -7,9 +7,6 @@ the true surface samples of every category object (``shapes.make_shape(...).poin
 
 from __future__ import annotations
 
-import base64
-from pathlib import Path
-
 import numpy as np
 
 from csnap_lib import geometry, shapes
@@ -96,19 +93,7 @@ def meshcat_commands(detections, scene: dict | None = None, point_size: float = 
 
 
 def meshcat_html(detections, scene: dict | None = None) -> str:
-    """A self-contained interactive HTML page of the reconstruction (no server, no network)."""
-    import meshcat
-    import umsgpack
+    """A self-contained interactive HTML page of the reconstruction (no server, no network) (notebook 08)."""
+    from csnap_lib.viz.shapes3d import meshcat_page
 
-    js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
-    calls = []
-    for cmd in meshcat_commands(detections, scene):
-        blob = base64.b64encode(umsgpack.packb(cmd.lower())).decode("ascii")
-        calls.append(f'fetch("data:application/octet-binary;base64,{blob}").then(r => r.arrayBuffer())'
-                     f'.then(b => viewer.handle_command_bytearray(new Uint8Array(b)));')
-    return ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>CenterSnap reconstruction</title></head><body>"
-            '<div id="meshcat-pane"></div>\n<script>' + js + "</script>\n<script>\n"
-            'var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));\n'
-            + "\n".join(calls) + "\n</script>"
-            "<style>body {margin: 0;} #meshcat-pane {width: 100vw; height: 100vh; overflow: hidden;}</style>"
-            "</body></html>")
+    return meshcat_page(meshcat_commands(detections, scene), title="CenterSnap reconstruction")

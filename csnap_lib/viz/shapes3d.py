@@ -302,16 +302,21 @@ def meshcat_html(objects, spacing: float = 1.15, frames: bool = True, points: bo
     No server process, no network: the commands are embedded as base64 msgpack next to meshcat's bundled
     ``main.min.js`` (the same page meshcat's ``Visualizer.static_html()`` asks its server for).
     """
+    return meshcat_page(meshcat_scene_commands(objects, spacing=spacing, frames=frames, points=points))
+
+
+def meshcat_page(commands, title: str = "MeshCat") -> str:
+    """A self-contained HTML page that replays meshcat ``commands`` in meshcat's bundled viewer (no server)."""
     import meshcat
     import umsgpack
 
     js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
     calls = []
-    for cmd in meshcat_scene_commands(objects, spacing=spacing, frames=frames, points=points):
+    for cmd in commands:
         blob = base64.b64encode(umsgpack.packb(cmd.lower())).decode("ascii")
         calls.append(f'fetch("data:application/octet-binary;base64,{blob}").then(r => r.arrayBuffer())'
                      f'.then(b => viewer.handle_command_bytearray(new Uint8Array(b)));')
-    return ("<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>MeshCat</title></head><body>"
+    return (f"<!DOCTYPE html>\n<html><head><meta charset=utf-8><title>{title}</title></head><body>"
             '<div id="meshcat-pane"></div>\n<script>' + js + "</script>\n<script>\n"
             'var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));\n'
             + "\n".join(calls) + "\n</script>"
