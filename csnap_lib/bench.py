@@ -116,7 +116,9 @@ def bench_ae(repeat: int = 10) -> dict:
     1024 input points and the course decoder (``cfg.ae.n_out_points``) against 2048-point targets;
     ``ae_chamfer_s`` the Chamfer distance alone (forward + backward) and ``ae_chamfer_dense_s`` the same
     with autograd through the full distance matrix (``cdist`` + ``min``), for comparison;
-    ``ae_encode_ms_per_shape`` the eval-mode encoder. ``tcmalloc`` says whether it was preloaded.
+    ``ae_encode_ms_per_shape`` the eval-mode encoder. ``ae_train_step_s_preset`` is the step at the course
+    preset's own batch size and ``ae_course_train_min_estimate`` that times the preset's steps (the training
+    time of ``make weights``, without data loading). ``tcmalloc`` says whether it was preloaded.
     """
     import os
 
@@ -134,8 +136,8 @@ def bench_ae(repeat: int = 10) -> dict:
     model = build_autoencoder(cfg)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
-    def step():
-        loss = chamfer_distance(model(inp), target)
+    def step(b=32):
+        loss = chamfer_distance(model(inp[:b]), target[:b])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -152,6 +154,9 @@ def bench_ae(repeat: int = 10) -> dict:
     figures = {"ae_train_step_s": round(timeit(step, repeat=repeat, warmup=2), 3),
                "ae_chamfer_s": round(timeit(chamfer, repeat=repeat, warmup=2), 3),
                "ae_chamfer_dense_s": round(timeit(chamfer_dense, repeat=max(3, repeat // 2), warmup=1), 3)}
+    preset_step = timeit(lambda: step(cfg.batch_size), repeat=repeat, warmup=2)
+    figures["ae_train_step_s_preset"] = round(preset_step, 3)
+    figures["ae_course_train_min_estimate"] = round(preset_step * cfg.steps / 60, 1)
     model.eval()
     with torch.no_grad():
         figures["ae_encode_ms_per_shape"] = round(1e3 * timeit(lambda: model.encode(inp), repeat=repeat) / 32, 2)

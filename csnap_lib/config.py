@@ -179,6 +179,17 @@ def _paper() -> Config:
 _PRESETS = {"tiny": _tiny, "course": _course, "paper": _paper}
 
 
+def net_config(cfg) -> NetConfig:
+    """The network settings of ``cfg``: a ``Config`` (its ``.net``), a ``NetConfig`` itself, or ``None`` (defaults)."""
+    if cfg is None:
+        return NetConfig()
+    if isinstance(cfg, Config):
+        return cfg.net
+    if isinstance(cfg, NetConfig):
+        return cfg
+    raise ValueError(f"cfg: expected a Config, a NetConfig or None, got {type(cfg).__name__}")
+
+
 def fast_mode() -> bool:
     """True when ``CSNAP_FAST=1`` is set (the test command sets it)."""
     return os.environ.get("CSNAP_FAST", "0").strip() in ("1", "true", "True", "yes")

@@ -115,15 +115,9 @@ O3D_GROUPS = ("latent", "rotation", "translation", "scale")
 
 
 def _net_cfg(cfg):
-    from csnap_lib.config import Config, NetConfig
+    from csnap_lib.config import net_config
 
-    if cfg is None:
-        return NetConfig()
-    if isinstance(cfg, Config):
-        return cfg.net
-    if isinstance(cfg, NetConfig):
-        return cfg
-    raise ValueError(f"cfg: expected a Config, a NetConfig or None, got {type(cfg).__name__}")
+    return net_config(cfg)
 
 
 def _check_map(x, name: str, channels: int | None = None) -> None:

@@ -50,7 +50,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from csnap_lib import geometry
-from csnap_lib.config import Config, NetConfig
+from csnap_lib.config import net_config
 
 # ---- the 141-D object-centric parameter vector -----------------------------------------------------
 LATENT_DIM = 128
@@ -70,14 +70,7 @@ Codes = Mapping[int, np.ndarray] | Callable[[int], np.ndarray]
 
 
 # ---- small pieces -------------------------------------------------------------------------------------
-def _net(cfg) -> NetConfig:
-    if cfg is None:
-        return NetConfig()
-    if isinstance(cfg, Config):
-        return cfg.net
-    if isinstance(cfg, NetConfig):
-        return cfg
-    raise ValueError(f"cfg: expected a Config, a NetConfig or None, got {type(cfg).__name__}")
+_net = net_config  # a Config, a NetConfig or None -> NetConfig
 
 
 def check_scene(scene: dict, stride: int = 8) -> tuple[int, int, int]:

@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from csnap_lib.config import Config, NetConfig
+from csnap_lib.config import net_config
 from csnap_lib.models.backbone import ResNet18FPN
 from csnap_lib.models.heads import MergeHead
 from csnap_lib.targets import NUM_CLASSES, PARAM_DIM, SCALE, TRANSLATION
@@ -56,14 +56,7 @@ TYPICAL_SCALE_M = 0.2  # initial bias of the scale channel
 OUTPUT_KEYS = ("heatmap", "params", "depth", "semantic")
 
 
-def _net(cfg) -> NetConfig:
-    if cfg is None:
-        return NetConfig()
-    if isinstance(cfg, Config):
-        return cfg.net
-    if isinstance(cfg, NetConfig):
-        return cfg
-    raise ValueError(f"cfg: expected a Config, a NetConfig or None, got {type(cfg).__name__}")
+_net = net_config  # a Config, a NetConfig or None -> NetConfig
 
 
 class CenterSnap(nn.Module):
