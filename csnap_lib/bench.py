@@ -56,7 +56,8 @@ def bench_network(repeat: int = 30) -> dict:
 
     ``network_ms_WxH``: median forward time of the inference set-up of notebook 05 (BatchNorm folded,
     ``channels_last``, bf16 autocast where the CPU has native bf16, fp32 otherwise; CUDA when present);
-    ``network_ms_WxH_unfolded`` the same model with its BatchNorm layers kept. ``reconstruction_ms``: peak
+    ``network_ms_WxH_unfolded`` the same model with its BatchNorm layers kept; ``..._min`` the fastest call (on
+    a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``: peak
     extraction on a 640x480 output, reading 6 vectors, SVD+, decoding 6 shape codes with the course's decoder
     (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the paper's 2048) and moving the points
     into the camera frame.
@@ -80,11 +81,16 @@ def bench_network(repeat: int = 30) -> dict:
         rgb = torch.rand(1, 3, h, w, device=device)
         depth = 0.5 + torch.rand(1, 1, h, w, device=device)
         for name, m in ((f"network_ms_{w}x{h}", fast), (f"network_ms_{w}x{h}_unfolded", model)):
-            def step(m=m, rgb=rgb, depth=depth):
+            times = []
+
+            def step(m=m, rgb=rgb, depth=depth, times=times):
+                t0 = time.perf_counter()
                 m(rgb, depth)
                 sync()
+                times.append(time.perf_counter() - t0)
             with torch.no_grad(), centersnap.autocast_context(device):
                 figures[name] = round(1e3 * timeit(step, repeat=repeat, warmup=3), 2)
+            figures[name + "_min"] = round(1e3 * min(times[3:]), 2)  # the undisturbed cost on a shared CPU
         figures[f"network_gflops_{w}x{h}"] = round(centersnap.count_flops(model, h, w) / 1e9, 2)
 
     rng = np.random.default_rng(0)
@@ -103,9 +109,16 @@ def bench_network(repeat: int = 30) -> dict:
             pts = ae.decode(code)  # (6, n_points, 3) canonical
             return (s[:, None, None] * pts) @ R.transpose(1, 2) + t[:, None, :]  # (6, n_points, 3) camera
 
+        times = []
+
+        def timed(reconstruct=reconstruct, times=times):
+            t0 = time.perf_counter()
+            reconstruct()
+            times.append(time.perf_counter() - t0)
         with torch.no_grad():
             assert reconstruct().shape == (6, n_points, 3)
-            figures[label] = round(1e3 * timeit(reconstruct, repeat=repeat, warmup=3), 2)
+            figures[label] = round(1e3 * timeit(timed, repeat=repeat, warmup=3), 2)
+        figures[label + "_min"] = round(1e3 * min(times[3:]), 2)
     return figures
 
 

@@ -67,7 +67,7 @@ class AEConfig:
     n_out_points: int = 1024  # decoder output (the official code outputs 2048)
     batch_size: int = 16
     lr: float = 1e-3  # Adam; warm-up over steps/50, then cosine to 1 % (train.cosine_lr)
-    steps: int = 1800
+    steps: int = 1200
     jitter: float = 0.01  # std of the per-point jitter augmentation (unit-diagonal units)
     seed: int = 0
 
@@ -156,7 +156,7 @@ def _tiny() -> Config:
         render=RenderConfig(width=160, height=120),
         shapes=ShapeConfig(n_train=8, n_val=2, n_test=3),
         data=DataConfig(n_train=48, n_val=8, n_test=8),
-        ae=AEConfig(steps=60, batch_size=16, n_in_points=512, n_out_points=512),
+        ae=AEConfig(steps=50, batch_size=16, n_in_points=256, n_out_points=512),
         net=NetConfig(batch_size=4, epochs=2, warmup_steps=5, num_workers=0, patience=2),
     )
 

@@ -145,7 +145,8 @@ def _new_autoencoder(cfg: Config) -> PointCloudAE:
 
 
 def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint_every: int = 100,
-                      resume: bool = True, progress: bool = True, callback=None) -> tuple[PointCloudAE, dict]:
+                      resume: bool = True, progress: bool = True, callback=None,
+                      model: PointCloudAE | None = None) -> tuple[PointCloudAE, dict]:
     """Train the shape auto-encoder of ``cfg`` with Adam and a cosine schedule; return ``(model, history)``.
 
     Introduced in notebook 04. ``points`` is the ``(M, P, 3)`` training set (default: the train split of
@@ -155,7 +156,9 @@ def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint
     truth. Every ``checkpoint_every`` steps the state is saved atomically to ``checkpoint_path`` (default
     :func:`ae_checkpoint_path`; ``None`` with ``checkpoint_every=0`` saves nothing); with ``resume=True``
     a matching checkpoint is continued. ``callback(step, loss)`` is called after every step (a live plot;
-    raising in it interrupts training). ``history`` holds the per-step ``loss`` and ``lr`` and ``seconds``.
+    raising in it interrupts training). ``model`` trains a given auto-encoder instead of a fresh
+    ``build_autoencoder(cfg.ae)`` (notebook 04 compares the official encoder without BatchNorm).
+    ``history`` holds the per-step ``loss`` and ``lr`` and ``seconds``.
     """
     from tqdm.auto import tqdm
 
@@ -170,12 +173,12 @@ def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint
     if points.ndim != 3 or points.shape[2] != 3 or len(points) < 1:
         raise ValueError(f"train_autoencoder: expected points (M, P, 3), got {tuple(points.shape)}")
     batch = min(a.batch_size, len(points))
-    model = _new_autoencoder(cfg)
+    model = _new_autoencoder(cfg) if model is None else model
     optimizer = torch.optim.Adam(model.parameters(), lr=a.lr)
     generator = torch.Generator().manual_seed(a.seed)
     losses, lrs, step, seconds = [], [], 0, 0.0
     warmup = max(1, a.steps // 50)
-    key = {"fingerprint": cfg.fingerprint(*AE_SECTIONS), "n_shapes": int(len(points))}
+    key = {"fingerprint": cfg.fingerprint(*AE_SECTIONS), "n_shapes": int(len(points)), **model.hparams()}
     if checkpoint_path is None and checkpoint_every:
         checkpoint_path = ae_checkpoint_path(cfg)
     if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
@@ -210,7 +213,7 @@ def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint
             save_checkpoint(checkpoint_path, {
                 "key": key, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "rng": generator.get_state(), "step": step, "seconds": time.perf_counter() - t0,
-                "loss": torch.tensor(losses), "lr": torch.tensor(lrs)})
+                "loss": torch.tensor(losses, dtype=torch.float64), "lr": torch.tensor(lrs, dtype=torch.float64)})
         if callback is not None:
             callback(step, losses[-1])
     bar.close()

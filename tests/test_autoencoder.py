@@ -87,21 +87,29 @@ def test_max_pool_linear_equals_plain_max_pool_values_and_gradients():
 
 def test_fast_max_pool_gives_the_same_codes_as_the_plain_layers():
     torch.manual_seed(0)
-    enc = PointNetEncoder(latent_dim=32)
+    enc = PointNetEncoder(latent_dim=32).eval()
     x = torch.as_tensor(synthetic_clouds(300))
-    f = enc.point_features(x)  # (3, 300, 256)
-    plain = enc.fc(enc.mlp3(f).max(dim=1).values)  # what the layers compute without max_pool_linear
-    torch.testing.assert_close(enc(x), plain, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        f = enc.point_features(x)  # (3, 300, 256)
+        plain = enc.fc(enc.mlp3(f).max(dim=1).values)  # what the layers compute without max_pool_linear
+        torch.testing.assert_close(enc(x), plain, rtol=1e-5, atol=1e-5)
 
 
-def test_batchnorm_variant_trains_and_is_recorded():
+def _bn_layers(model):
+    return [n for n, mod in model.named_modules() if isinstance(mod, torch.nn.BatchNorm1d)]
+
+
+def test_batchnorm_layout_and_the_official_encoder_without_it():
     torch.manual_seed(0)
-    model = PointCloudAE(latent_dim=16, n_out_points=32, batch_norm=True)
+    bn_layers = _bn_layers
+    course = PointCloudAE(latent_dim=16, n_out_points=32)  # default: BatchNorm before the widest layer
+    assert bn_layers(course) and all(n.startswith(("encoder.mlp1", "encoder.mlp2")) for n in bn_layers(course))
+    official = PointCloudAE(latent_dim=16, n_out_points=32, batch_norm=False)
+    assert bn_layers(official) == [] and official.hparams()["batch_norm"] is False
     x = torch.rand(4, 64, 3) - 0.5
-    chamfer_distance(model(x), x).backward()
-    assert model.encoder.mlp1.net[0].weight.grad is not None
-    assert model.hparams() == {"latent_dim": 16, "n_out_points": 32, "batch_norm": True}
-    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())
+    for model in (course, official):
+        chamfer_distance(model(x), x).backward()
+        assert model.encoder.mlp1.net[0].weight.grad is not None
 
 
 def test_small_autoencoder_overfits_two_shapes():
@@ -152,6 +160,9 @@ def test_mismatched_checkpoint_gives_a_clear_error(tmp_path):
     path = train.save_autoencoder(tmp_path / "ae.pt", model, cfg)
     with pytest.raises(ValueError, match="n_out_points is 128 in the checkpoint but 256"):
         train.load_autoencoder(path, _small_cfg(n_out_points=256))
+    official = train.save_autoencoder(tmp_path / "official.pt", PointCloudAE(128, 128, batch_norm=False), cfg)
+    with pytest.raises(ValueError, match="batch_norm is False in the checkpoint but True"):
+        train.load_autoencoder(official, cfg)
     other = PointCloudAE(latent_dim=64, n_out_points=128)
     with pytest.raises(ValueError, match=r"shape mismatch encoder\.fc\.weight"):
         train.load_state_checked(other, model.state_dict())

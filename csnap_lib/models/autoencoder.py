@@ -12,7 +12,10 @@ canonical point clouds (centred, unit bounding-box diagonal):
 The encoder follows the official layout (``shape_pretraining/model/auto_encoder.py``): a per-point MLP
 3 -> 64 -> 128, a first max-pool whose 128-D result is appended to every point's features, a second
 per-point MLP 256 -> 256 -> 1024, a second max-pool and a linear map 1024 -> 128. The official code has
-no BatchNorm; ``batch_norm=True`` adds it after every per-point layer (an experiment of notebook 04).
+no BatchNorm. The course adds BatchNorm after the per-point layers *before* the widest one
+(``batch_norm=True``, the default): it learns shape-specific codes several times sooner (notebook 04
+compares the two), while the widest layer (256 -> 1024) stays without it, so that its max-pool can use
+the fast :func:`max_pool_linear`. ``batch_norm=False`` gives the official encoder.
 
 Points are stored as ``(B, N, 3)`` tensors throughout, and the per-point MLP is a stack of ``nn.Linear``
 layers acting on the last axis. That is exactly a ``Conv1d`` with kernel size 1 on ``(B, 3, N)`` -- the
@@ -101,17 +104,19 @@ class PointNetEncoder(nn.Module):
     """PointNet encoder ``g_phi``: points ``(B, N, 3)`` -> shape codes ``(B, latent_dim)`` (notebook 04).
 
     Two per-point MLPs with a max-pool after each; the first pooled feature is appended to every point
-    (official layout), the second goes through a linear layer (no activation) to the code. Without
-    BatchNorm the last per-point layer and its max-pool use :func:`max_pool_linear`.
+    (official layout), the second goes through a linear layer (no activation) to the code. The widest
+    layer and its max-pool are computed by :func:`max_pool_linear`. ``batch_norm=True`` puts BatchNorm
+    after the per-point layers 3 -> 64 -> 128 and 256 -> 256 (not after 256 -> 1024: BatchNorm there would
+    need all ``N x 1024`` activations in the graph).
     """
 
-    def __init__(self, latent_dim: int = 128, batch_norm: bool = False):
+    def __init__(self, latent_dim: int = 128, batch_norm: bool = True):
         super().__init__()
         self.latent_dim = int(latent_dim)
         self.batch_norm = bool(batch_norm)
         self.mlp1 = SharedMLP([3, 64, 128], batch_norm)
         self.mlp2 = SharedMLP([256, 256], batch_norm)
-        self.mlp3 = SharedMLP([256, 1024], batch_norm)  # the widest layer: 1024 features per point
+        self.mlp3 = SharedMLP([256, 1024])  # the widest layer: 1024 features per point, never BatchNorm
         self.fc = nn.Linear(1024, self.latent_dim)
 
     def point_features(self, points: torch.Tensor) -> torch.Tensor:
@@ -123,10 +128,7 @@ class PointNetEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         f = self.point_features(points)  # (B, N, 256)
-        if self.batch_norm:
-            h = self.mlp3(f).max(dim=1).values  # (B, 1024) plain max-pool
-        else:
-            h = max_pool_linear(f, self.mlp3.net[0])  # (B, 1024), same values as the line above
+        h = max_pool_linear(f, self.mlp3.net[0])  # (B, 1024) = self.mlp3(f).max(dim=1).values
         return self.fc(h)  # (B, latent_dim)
 
 
@@ -156,10 +158,12 @@ class PointDecoder(nn.Module):
 class PointCloudAE(nn.Module):
     """The shape auto-encoder: ``decode(encode(P))`` reconstructs a canonical point cloud (notebook 04).
 
-    ``n_in`` points of any number go in (the encoder does not care), ``n_out_points`` come out.
+    Any number of points goes in (the encoder does not care), ``n_out_points`` come out.
+    ``batch_norm=False`` is the official encoder without BatchNorm (see :class:`PointNetEncoder`); in eval
+    mode BatchNorm uses its running statistics, so the codes of a shape do not depend on its batch.
     """
 
-    def __init__(self, latent_dim: int = 128, n_out_points: int = 1024, batch_norm: bool = False):
+    def __init__(self, latent_dim: int = 128, n_out_points: int = 1024, batch_norm: bool = True):
         super().__init__()
         if int(latent_dim) < 1 or int(n_out_points) < 1:
             raise ValueError(f"latent_dim and n_out_points must be positive, got {latent_dim}, {n_out_points}")
@@ -188,7 +192,7 @@ class PointCloudAE(nn.Module):
         return self.decode(self.encode(points))  # (B, n_out_points, 3)
 
 
-def build_autoencoder(ae_cfg, batch_norm: bool = False) -> PointCloudAE:
+def build_autoencoder(ae_cfg, batch_norm: bool = True) -> PointCloudAE:
     """The auto-encoder for an ``AEConfig`` (``cfg.ae``): latent size and output point count (notebook 04)."""
     return PointCloudAE(latent_dim=ae_cfg.latent_dim, n_out_points=ae_cfg.n_out_points, batch_norm=batch_norm)
 

@@ -27,16 +27,19 @@ def _smooth(values, window: int) -> np.ndarray:
 
 
 def plot_loss_curve(losses, ax=None, floor: float | None = None, smooth: int = 20, title: str | None = None,
-                    label: str = "training Chamfer distance"):
-    """Per-step loss (faint) and its running mean (bold) on a log axis; ``floor`` draws a dashed line."""
+                    label: str = "training Chamfer distance", color: str = "tab:blue"):
+    """Per-step loss (faint) and its running mean (bold) on a log axis; ``floor`` draws a dashed line.
+
+    Call it again with the same ``ax`` (and another ``color``) to add a second curve.
+    """
     import matplotlib.pyplot as plt
 
     losses = np.asarray(losses, dtype=np.float64)
     if ax is None:
         _, ax = plt.subplots(figsize=(6.0, 3.2))
     steps = np.arange(1, len(losses) + 1)
-    ax.plot(steps, losses, color="tab:blue", alpha=0.25, lw=0.8)
-    ax.plot(steps, _smooth(losses, smooth), color="tab:blue", lw=2.0, label=label)
+    ax.plot(steps, losses, color=color, alpha=0.25, lw=0.8)
+    ax.plot(steps, _smooth(losses, smooth), color=color, lw=2.0, label=label)
     if floor is not None:
         ax.axhline(floor, color="k", ls="--", lw=1.0, label=f"sampling floor {floor:.1e}")
     ax.set_yscale("log")
@@ -50,35 +53,48 @@ def plot_loss_curve(losses, ax=None, floor: float | None = None, smooth: int = 2
 
 
 class LiveLossPlot:
-    """A loss curve that redraws itself in a notebook while training runs.
+    """Loss curves that redraw themselves in a notebook while training runs.
 
-    Use as ``callback=LiveLossPlot(total_steps)`` of ``train.train_autoencoder``; it redraws every
-    ``every`` steps and once more at the end (:meth:`close`), leaving the final figure as the output.
+    ``live.callback(i)`` is a ``callback(step, loss)`` for ``train.train_autoencoder`` that feeds curve
+    ``i`` (named ``labels[i]``); the figure is redrawn every ``every`` steps and by :meth:`close`, which
+    leaves the final figure as the cell's output.
     """
 
-    def __init__(self, total_steps: int, every: int = 10, floor: float | None = None, title: str | None = None):
+    COLORS = ("tab:gray", "tab:blue", "tab:orange", "tab:green")
+
+    def __init__(self, total_steps: int, every: int = 10, floor: float | None = None, title: str | None = None,
+                 labels=("training Chamfer distance",)):
         import matplotlib.pyplot as plt
         from IPython.display import display
 
         self.total, self.every, self.floor, self.title = int(total_steps), max(1, int(every)), floor, title
-        self.losses: list[float] = []
+        self.labels = tuple(labels)
+        self.losses: list[list[float]] = [[] for _ in self.labels]
         self.fig, self.ax = plt.subplots(figsize=(6.0, 3.2))
         plt.close(self.fig)  # shown only through the display handle below
         self.handle = display(self.fig, display_id=True)
 
     def _draw(self):
         self.ax.clear()
-        plot_loss_curve(self.losses, ax=self.ax, floor=self.floor, title=self.title)
+        for i, (label, losses) in enumerate(zip(self.labels, self.losses)):
+            if losses:
+                plot_loss_curve(losses, ax=self.ax, floor=self.floor if i == 0 else None, title=self.title,
+                                label=label, color=self.COLORS[i % len(self.COLORS)], smooth=10)
         self.ax.set_xlim(0, self.total)
         self.handle.update(self.fig)
 
-    def __call__(self, step: int, loss: float) -> None:
-        self.losses.append(float(loss))
-        if step % self.every == 0 or step == self.total:
-            self._draw()
+    def callback(self, i: int = 0):
+        """The ``callback(step, loss)`` that feeds curve ``i``."""
+
+        def update(step: int, loss: float) -> None:
+            self.losses[i].append(float(loss))
+            if step % self.every == 0 or step == self.total:
+                self._draw()
+
+        return update
 
     def close(self) -> None:
-        """Draw the final curve."""
+        """Draw the final curves."""
         self._draw()
 
 
@@ -122,6 +138,7 @@ def plot_chamfer_vs_floor(chamfer: dict, floor: dict, ax=None, title: str | None
     for xi, n in zip(x, names):
         ax.text(xi - 0.2, chamfer[n], f"{chamfer[n] / floor[n]:.2f}x", ha="center", va="bottom", fontsize=8)
     ax.set_xticks(x, names)
+    ax.margins(y=0.15)
     ax.set_ylabel("Chamfer distance")
     ax.legend(fontsize=8, loc="lower right")
     if title:
