@@ -178,12 +178,80 @@ def bench_ae(repeat: int = 10) -> dict:
     return figures
 
 
+def bench_train(repeat: int = 10) -> dict:
+    """One joint-training step of the CenterSnap network at the course preset (notebook 07).
+
+    ``train_step_s``: median time of ``train.network_train_step`` (autocast forward, combined loss, backward,
+    clipping, Adam) on a batch of ``cfg.net.batch_size`` course-resolution scenes already in memory: the
+    compute of a step. ``train_data_s_per_batch`` is preparing such a batch in the training process (targets
+    from the raw ground truth, depth noise, colour jitter, collation) from scenes cached in memory, as the
+    course preset does (``num_workers=0``); ``train_step_total_s`` their sum, and
+    ``train_epoch_min_estimate`` one epoch of the course training split at that rate. The scenes are the
+    first of the course train split when it exists, else the committed sample scenes; the shape codes are
+    the cached ones when present, else random (the timing does not depend on their values).
+    """
+    import tempfile
+
+    import numpy as np
+    import torch
+
+    from csnap_lib import paths, train
+    from csnap_lib.config import preset
+    from csnap_lib.models.centersnap import build_model, default_device
+
+    cfg = preset("course")
+    b = cfg.net.batch_size
+    device = default_device()
+    train_dir = paths.split_dir("course", "train")
+    codes_path = train.latent_codes_path(cfg, "train")
+    class Codes(dict):  # the cached codes; a random code for any instance they lack
+        def __missing__(self, sid):
+            code = self[sid] = np.random.default_rng(int(sid)).normal(size=cfg.ae.latent_dim).astype(np.float32)
+            return code
+
+    code_of = Codes()
+    if codes_path.exists():
+        with np.load(codes_path) as z:
+            code_of.update({int(i): c for i, c in zip(z["shape_ids"], z["codes"])})
+    else:
+        code_of.update({-k: code_of[-k] for k in range(1, 17)})  # a spread for the automatic loss unit
+    with tempfile.TemporaryDirectory() as tmp:
+        files = sorted(train_dir.glob("scene_*.npz"))[:b] if train_dir.is_dir() else []
+        source = "course train split"
+        if len(files) < b:
+            sample = sorted(paths.sample_dir().glob("course_*.npz"))
+            files = [sample[k % len(sample)] for k in range(b)]
+            source = "committed sample scenes"
+        for k, f in enumerate(files):
+            Path(tmp, f"scene_{k:05d}.npz").symlink_to(Path(f).resolve())
+        samples = train.NetSamples(tmp, code_of, cfg, augment=True, seed=0)
+        items = [samples[k] for k in range(b)]  # fills the in-memory cache
+        data_s = timeit(lambda: train.collate_net([samples[k] for k in range(b)]), repeat=repeat, warmup=1)
+    batch = train._to_device(train.collate_net(items), device)
+    torch.manual_seed(0)
+    model = build_model(cfg, device).train()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.net.lr)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    def step():
+        train.network_train_step(model, opt, batch, cfg, device, cfg.net.lr)
+        sync()
+    step_s = timeit(step, repeat=repeat, warmup=3)
+    n_train = cfg.data.n_train
+    return {"train_step_s": round(step_s, 3), "train_data_s_per_batch": round(data_s, 3),
+            "train_step_total_s": round(step_s + data_s, 3), "train_batch": b,
+            "train_resolution": f"{cfg.render.width}x{cfg.render.height}", "train_device": str(device),
+            "train_epoch_min_estimate": round((n_train // b) * (step_s + data_s) / 60, 1),
+            "train_scenes": source}
+
+
 # (insert new benchmark functions above this line)
 
 BENCHES: dict = {
     "render": bench_render,
     "network": bench_network,
     "ae": bench_ae,
+    "train": bench_train,
     # (insert new registry entries above this line)
 }
 

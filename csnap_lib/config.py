@@ -76,20 +76,20 @@ class AEConfig:
 class NetConfig:
     """The CenterSnap network and its training (notebooks 05-07)."""
 
-    stem_channels: int = 32  # C_s of each RGB / depth stem (paper III-A)
+    stem_channels: int = 32  # C_s of each RGB / depth stem (paper III-C)
     fpn_channels: int = 64
     head_channels: int = 64
     output_stride: int = 8  # R in the paper
     batch_size: int = 8
     lr: float = 1e-3
     warmup_steps: int = 200
-    epochs: int = 5
+    epochs: int = 8
     patience: int = 4  # early stopping on the validation loss
     num_workers: int = 0  # data in the training process: on 2 cores, loader workers slow torch down (OpenMP)
     heatmap_sigma_scale: float = 0.25  # sigma (px) = this x projected object diameter (px)
     mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value
     peak_threshold: float = 0.3  # inference: heatmap peaks above this value
-    lambda_heat: float = 100.0  # paper weights (Sec. III-E)
+    lambda_heat: float = 100.0  # paper weights (Sec. III-D)
     lambda_o3d: float = 1.0
     lambda_depth: float = 1.0
     lambda_sem: float = 1.0

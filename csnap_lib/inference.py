@@ -1,6 +1,6 @@
 """From output maps to objects: peaks, the vectors under them, SVD+ and the class (notebooks ``05``-``06``).
 
-Paper Sec. III-E: "we perform peak detection [...] on the heatmap output to get detected centerpoints for each
+Paper Sec. III-D: "we perform peak detection [...] on the heatmap output to get detected centerpoints for each
 object [...] We perform non-maximum suppression on the detected heatmap maximas using a 3x3 max-pooling [...]
 Lastly, we directly sample the object-centric 3D parameter map of each object [...] at the predicted center
 location." The primitives here do exactly that on the stride-8 maps of ``models.centersnap``:
@@ -172,7 +172,7 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
 
 
 # ---- full prediction ---------------------------------------------------------------------------------
-# ``predict`` (paper Sec. III-E; notebook 08): one forward pass, peaks, and at each peak the class, score,
+# ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score,
 # rotation (SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
 # auto-encoder; the points put in the camera frame (p_cam = R (s p) + t); the object's 3D box and size from the
 # decoded points and the scale.

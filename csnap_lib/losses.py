@@ -94,7 +94,7 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
 
 
 # ---- CenterSnap network ---------------------------------------------------------------------------
-# Paper Sec. III-E: L = lambda_inst L_inst + lambda_O3d L_O3d + lambda_D L_D with weights 100, 1, 1; the course
+# Paper Sec. III-D: L = lambda_inst L_inst + lambda_O3d L_O3d + lambda_D L_D with weights 100, 1, 1; the course
 # adds lambda_sem L_sem (weight 1) for the semantic head that names each detection's class.
 #
 # Units of the 141 channels. Translation in metres (errors of centimetres) and rotation entries in [-1, 1]
@@ -202,7 +202,7 @@ def o3d_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cfg=N
 def depth_loss(pred: torch.Tensor, target: torch.Tensor, cfg=None) -> torch.Tensor:
     """``L_D``: Huber of the depth error in ``depth_unit_m`` over the cells with valid (> 0) target (notebook 06).
 
-    The network sees the noisy depth and is asked for the clean one (paper Sec. III-D).
+    The network sees the noisy depth and is asked for the clean one (paper Sec. III-C).
     """
     _check_map(pred, "pred depth", 1)
     return masked_huber_loss(pred, target, target > 0, _net_cfg(cfg).depth_unit_m)

@@ -313,7 +313,7 @@ def latent_codes(cfg: Config, split: str, progress: bool = True) -> dict:
 
 
 # ---- CenterSnap network ----------------------------------------------------------------------------
-# Joint training (paper Sec. III-E and IV; notebook 07): the combined loss of `losses.centersnap_loss`, Adam
+# Joint training (paper Sec. III-D and IV; notebook 07): the combined loss of `losses.centersnap_loss`, Adam
 # with a linear warm-up and a cosine decay, on-the-fly depth noise and colour jitter, a DataLoader with
 # workers, channels_last + bf16 autocast where the CPU supports it (CUDA when present), validation every
 # epoch with losses and quick pose figures, early stopping on the validation loss, atomic per-epoch
@@ -551,6 +551,28 @@ def load_network(path, cfg: Config | None = None, device=None):
     return prepare_model(model, device).eval(), payload
 
 
+def network_train_step(model, opt, batch: dict, cfg: Config, device, lr: float) -> tuple:
+    """One optimiser step of joint training on a batch already on ``device``; returns ``(total, parts)``.
+
+    Autocast forward (bf16 where the CPU has it), the combined loss of ``losses.centersnap_loss``, backward,
+    gradient clipping at norm 10 and an Adam step at learning rate ``lr``. ``python -m csnap_lib.bench``
+    (``train_step_s``) times exactly this function.
+    """
+    from .losses import centersnap_loss
+    from .models.centersnap import autocast_context
+
+    for group in opt.param_groups:
+        group["lr"] = lr
+    with autocast_context(device):
+        out = model(batch["rgb"], batch["input_depth"])
+    total, parts = centersnap_loss(out, batch, cfg)
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    return total, parts
+
+
 def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | None = None,
                   stop_after_epochs: int | None = None, checkpoint_path=None, weights_path=None,
                   progress: bool = True, on_epoch_end=None, device=None):
@@ -564,8 +586,7 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
     from tqdm.auto import tqdm
 
     from . import dataset
-    from .losses import centersnap_loss
-    from .models.centersnap import autocast_context, build_model, default_device
+    from .models.centersnap import build_model, default_device
 
     rank, world = distributed_context()
     device = torch.device(device) if device is not None else default_device()
@@ -625,15 +646,8 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
             if k >= steps_per_epoch:
                 break
             batch = _to_device(batch, device)
-            for group in opt.param_groups:
-                group["lr"] = cosine_lr(state["step"], total_steps, cfg.net.lr, cfg.net.warmup_steps)
-            with autocast_context(device):
-                out = ddp(batch["rgb"], batch["input_depth"])
-            total, parts = centersnap_loss(out, batch, cfg)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
+            lr = cosine_lr(state["step"], total_steps, cfg.net.lr, cfg.net.warmup_steps)
+            total, parts = network_train_step(ddp, opt, batch, cfg, device, lr)
             state["step"] += 1
             for name, v in {"total": total.detach(), **parts}.items():
                 sums[name] = sums.get(name, 0.0) + float(v)

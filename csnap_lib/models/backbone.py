@@ -1,6 +1,6 @@
 """The CenterSnap backbone: two ResNet stems (RGB, depth) and a ResNet18 with a feature pyramid (notebook ``05``).
 
-Paper Sec. III-A: the RGB image and the depth image each go through a ResNet stem with ``C_s = 32`` output
+Paper Sec. III-C: the RGB image and the depth image each go through a ResNet stem with ``C_s = 32`` output
 channels at stride 4; the two feature maps are concatenated (64 channels) and fed to a ResNet18-FPN, whose
 pyramid levels all have 64 channels.
 

@@ -1,6 +1,6 @@
 """Heads that merge the pyramid levels into one stride-8 output map (notebooks ``05`` and ``06``).
 
-Paper Sec. III-A: "Our specialized heatmap head design merges the semantic information from all FPN levels
+Paper Sec. III-C: "Our specialized heatmap head design merges the semantic information from all FPN levels
 into one output. We use three upsampling stages followed by element-wise sum". :class:`MergeHead` does this
 for P3 (stride 8), P4 (16) and P5 (32), as the official ``PoseFPNHead`` does (``panoptic_backbone.py``):
 

@@ -66,8 +66,18 @@ def plot_reconstruction(detections, scene: dict | None = None, fig=None, positio
     return fig
 
 
-def meshcat_commands(detections, scene: dict | None = None, point_size: float = 0.006) -> list:
-    """meshcat ``SetObject`` commands of the predicted (colour) and true (grey) point clouds, camera frame."""
+def _thin(points: np.ndarray, max_points: int) -> np.ndarray:
+    """Every k-th row of ``points (P, 3)`` so that at most ``max_points`` remain."""
+    if max_points < 1:
+        raise ValueError(f"max_points must be at least 1, got {max_points}")
+    return points[:: -(-len(points) // max_points)] if len(points) > max_points else points
+
+
+def meshcat_commands(detections, scene: dict | None = None, point_size: float = 0.006, max_points: int = 512) -> list:
+    """meshcat ``SetObject`` commands of the predicted (colour) and true (grey) point clouds, camera frame.
+
+    Each cloud is thinned to at most ``max_points`` points (every k-th point), which keeps a notebook that
+    embeds the page small."""
     import matplotlib.colors as mcolors
     from meshcat import geometry as g
     from meshcat.commands import SetObject, SetTransform
@@ -77,13 +87,13 @@ def meshcat_commands(detections, scene: dict | None = None, point_size: float = 
     to_z_up = np.eye(4)
     to_z_up[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera (y down, z forward) -> meshcat (z up)
     for k, d in enumerate(detections):
-        pts = np.asarray(d.points_cam, np.float32).T  # (3, P)
+        pts = _thin(np.asarray(d.points_cam, np.float32), max_points).T  # (3, P)
         rgb = np.array(mcolors.to_rgb(CLASS_COLORS.get(d.class_id, "m")), np.float32)
         cmds.append(SetObject(g.PointsGeometry(pts, color=np.tile(rgb[:, None], pts.shape[1])),
                               g.PointsMaterial(size=point_size), MPath(("meshcat", "predicted", f"{k:02d}_{d.class_name}"))))
     if scene is not None:
         for k, (cid, p) in enumerate(ground_truth_points(scene)):
-            pts = np.asarray(p, np.float32).T
+            pts = _thin(np.asarray(p, np.float32), max_points).T
             cmds.append(SetObject(g.PointsGeometry(pts, color=np.full(pts.shape, 0.6, np.float32)),
                                   g.PointsMaterial(size=point_size * 0.8),
                                   MPath(("meshcat", "ground_truth", f"{k:02d}_{geometry.CLASS_NAMES[cid]}"))))
