@@ -19,6 +19,8 @@ code does not contain it, so this module is the course's own version, kept short
    Huber point-to-plane distance from every observed point (a fixed set) to its nearest compatible model
    point. The last iterate is returned if it scores within 5 % of the best pose seen, else the best one;
    the input pose is kept unless the score went down.
+6. **Stay local.** The rotation may turn at most ``max_rotation_deg`` (default 5) away from the input; ICP
+   refines a pose, it cannot turn round one that faces the wrong way, and without the cap it would try.
 
 Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
 from a local plane fit of the canonical cloud.
@@ -209,17 +211,43 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
 
 
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """The axis-angle vector (3,) of rotation ``R`` (the inverse of :func:`_exp_so3`)."""
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos))
+    if theta < 1e-9:
+        return np.zeros(3)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if np.pi - theta < 1e-6:  # a half turn: the axis from the symmetric part
+        k = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
+        k *= np.where(np.sign(w) == 0, 1.0, np.sign(w))
+        return theta * k / np.linalg.norm(k)
+    return theta * w / (2.0 * np.sin(theta))
+
+
+def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.ndarray:
+    """``R`` turned back along the geodesic to ``R_ref`` so that it is at most ``max_angle`` (rad) away."""
+    w = _log_so3(R @ R_ref.T)
+    angle = float(np.linalg.norm(w))
+    if angle <= max_angle:
+        return R
+    return _exp_so3(w * (max_angle / angle)) @ R_ref
+
+
 # ------------------------------------------------------------------------------------------- the ICP
 def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
-                max_corr_dist: float = 0.02, huber: float = 0.005, exclude_mask=None,
-                history: list | None = None) -> RefineResult:
+                max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 5.0,
+                exclude_mask=None, history: list | None = None) -> RefineResult:
     """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 09).
 
     ``points_canon`` (P, 3) is the reconstructed canonical cloud, ``(R, t, s)`` the predicted pose and
     metric scale (``p = R (s p_c) + t``; ``s`` stays fixed), ``depth`` (H, W) float metres with 0 = missing,
     ``K`` (3, 3). ``exclude_mask`` (H, W) bool marks pixels to ignore (e.g. other objects). ``huber`` is the
     Huber threshold (m) of the robust weights, ``max_corr_dist`` the largest accepted model-to-observed
-    distance (m). The returned pose never explains the observed depth worse than the input does (see
+    distance (m). ``max_rotation_deg`` (None: no limit) caps how far the refined rotation may turn away from the
+    input one: ICP is a local method, and a pose whose orientation is already wrong can be fitted more tightly
+    to the depth while turning further from the truth. The default, 5 degrees, was chosen on the course
+    validation split (5deg5cm of the refined poses: 26.2 without a cap, 30.3 / 31.0 / 26.8 with 3 / 5 / 10). The returned pose never explains the observed depth worse than the input does (see
     the module docstring); without enough observed points the input pose comes back with NaN RMSEs. See
     :class:`RefineResult`. Pass a list as ``history`` to receive one dict per pose tried (``R``, ``t``,
     ``cost``, ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
@@ -238,6 +266,8 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
     if not np.isfinite(s) or s <= 0:
         raise ValueError(f"refine_pose: s must be a positive scale in metres, got {s}")
     d, K = _check_depth_k(depth, K, "refine_pose")
+    if max_rotation_deg is not None and not (np.isfinite(max_rotation_deg) and max_rotation_deg >= 0):
+        raise ValueError(f"refine_pose: max_rotation_deg must be None or >= 0, got {max_rotation_deg}")
     for name, v in (("crop_margin", crop_margin), ("max_corr_dist", max_corr_dist), ("huber", huber)):
         if not np.isfinite(v) or v <= 0:
             raise ValueError(f"refine_pose: {name} must be positive, got {v}")
@@ -369,6 +399,8 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
         Rd = _exp_so3(step[:3])
         Rk = geometry.svd_plus(Rd @ Rk)
         tk = Rd @ (tk - c) + c + step[3:]
+        if max_rotation_deg is not None:
+            Rk = _limit_rotation(Rk, R0, np.radians(max_rotation_deg))
         cost_k = cost_of(Rk, tk)
         if history is not None:
             history.append({"R": Rk.copy(), "t": tk.copy(), "cost": cost_k, "n_pairs": int(len(i)), "gate": gate})
