@@ -11,13 +11,18 @@ import torch
 # ---- point clouds ---------------------------------------------------------------------------------
 
 
-def _check_cloud(p, name: str) -> None:
+def check_cloud(p, name: str = "points", finite: bool = False) -> torch.Tensor:
+    """Raise ``ValueError`` unless ``p`` is a float tensor ``(B, N, 3)`` with N >= 1 (and, with ``finite``, no
+    NaN or inf); return it. Used by the Chamfer distance and the auto-encoder (notebook 04)."""
     if not isinstance(p, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor (B, N, 3), got {type(p).__name__}")
     if p.ndim != 3 or p.shape[-1] != 3 or p.shape[1] < 1:
         raise ValueError(f"{name}: expected shape (B, N, 3) with N >= 1, got {tuple(p.shape)}")
     if not p.is_floating_point():
         raise ValueError(f"{name}: expected a floating-point tensor, got dtype {p.dtype}")
+    if finite and not torch.isfinite(p).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+    return p
 
 
 def squared_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -26,8 +31,8 @@ def squared_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     Uses ``|x|^2 + |y|^2 - 2 x.y`` (one batched matrix product), clamped at 0 against round-off.
     Introduced in notebook 04.
     """
-    _check_cloud(x, "x")
-    _check_cloud(y, "y")
+    check_cloud(x, "x")
+    check_cloud(y, "y")
     x2 = (x * x).sum(-1)  # (B, N)
     y2 = (y * y).sum(-1)  # (B, M)
     d = torch.baddbmm(y2.unsqueeze(1), x, y.transpose(1, 2), alpha=-2.0)  # (B, N, M) = |y|^2 - 2 x.y
@@ -44,8 +49,8 @@ def nearest_neighbours(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, 
     ``x`` minimises ``[x, 1] . [-2y, |y|^2]``: one matrix product with 4-D rows. One shape at a time,
     each direction's ``N x M`` matrix is built, reduced along its contiguous last axis and freed.
     """
-    _check_cloud(x, "x")
-    _check_cloud(y, "y")
+    check_cloud(x, "x")
+    check_cloud(y, "y")
     with torch.no_grad():
         x, y = x.detach(), y.detach()
         idx_xy = _nearest_rows(x, y)  # (B, N)
@@ -78,8 +83,8 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
     is the exact gradient of the formula above: the derivative of a ``min`` is the derivative of the
     term that attains it (ties have probability zero for continuous data).
     """
-    _check_cloud(x, "x")
-    _check_cloud(y, "y")
+    check_cloud(x, "x")
+    check_cloud(y, "y")
     if x.shape[0] != y.shape[0]:
         raise ValueError(f"chamfer_distance: batch sizes differ, x has {x.shape[0]} and y has {y.shape[0]}")
     if reduction not in ("mean", "none"):

@@ -36,15 +36,9 @@ __all__ = [
 
 def check_points(points: torch.Tensor, name: str = "points") -> torch.Tensor:
     """Check that ``points`` is a float tensor ``(B, N, 3)`` with N >= 1 and finite values (notebook 04)."""
-    if not isinstance(points, torch.Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor (B, N, 3), got {type(points).__name__}")
-    if points.ndim != 3 or points.shape[-1] != 3 or points.shape[1] < 1:
-        raise ValueError(f"{name}: expected shape (B, N, 3) with N >= 1, got {tuple(points.shape)}")
-    if not points.is_floating_point():
-        raise ValueError(f"{name}: expected a floating-point tensor, got dtype {points.dtype}")
-    if not torch.isfinite(points).all():
-        raise ValueError(f"{name}: contains NaN or inf")
-    return points
+    from csnap_lib.losses import check_cloud
+
+    return check_cloud(points, name, finite=True)
 
 
 class SharedMLP(nn.Module):
@@ -202,6 +196,18 @@ def _as_points_tensor(points) -> torch.Tensor:
     return check_points(t if t.ndim == 3 else t.unsqueeze(0), "points")
 
 
+def _in_eval_batches(model: nn.Module, fn, x: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """``fn`` applied to ``x`` in batches of ``batch_size`` with ``model`` in eval mode and no gradient,
+    concatenated; the model's mode is restored afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            return torch.cat([fn(x[s:s + batch_size]) for s in range(0, len(x), batch_size)])
+    finally:
+        model.train(was_training)
+
+
 def encode_bank(model: PointCloudAE, points, batch_size: int = 64):
     """Shape codes of many point clouds: ``(M, N, 3)`` array or tensor -> ``(M, latent_dim)`` float32 numpy.
 
@@ -209,14 +215,8 @@ def encode_bank(model: PointCloudAE, points, batch_size: int = 64):
     Introduced in notebook 04 (the ground-truth codes of the CenterSnap targets).
     """
     pts = _as_points_tensor(points)  # (M, N, 3)
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            codes = [model.encode(pts[s:s + batch_size]) for s in range(0, len(pts), batch_size)]
-    finally:
-        model.train(was_training)
-    return torch.cat(codes).numpy().astype(np.float32)  # (M, latent_dim)
+    codes = _in_eval_batches(model, model.encode, pts, batch_size)
+    return codes.numpy().astype(np.float32)  # (M, latent_dim)
 
 
 def decode_codes(model: PointCloudAE, codes, batch_size: int = 64):
@@ -224,14 +224,8 @@ def decode_codes(model: PointCloudAE, codes, batch_size: int = 64):
     z = torch.as_tensor(np.asarray(codes, dtype=np.float32))
     if z.ndim == 1:
         z = z.unsqueeze(0)
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            out = [model.decode(z[s:s + batch_size]) for s in range(0, len(z), batch_size)]
-    finally:
-        model.train(was_training)
-    return torch.cat(out).numpy().astype(np.float32)  # (M, n_out_points, 3)
+    out = _in_eval_batches(model, model.decode, z, batch_size)
+    return out.numpy().astype(np.float32)  # (M, n_out_points, 3)
 
 
 def reconstruct(model: PointCloudAE, points, batch_size: int = 64):
