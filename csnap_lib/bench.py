@@ -195,7 +195,7 @@ def bench_train(repeat: int = 10) -> dict:
     import numpy as np
     import torch
 
-    from csnap_lib import paths, train
+    from csnap_lib import dataset, paths, train
     from csnap_lib.config import preset
     from csnap_lib.models.centersnap import build_model, default_device
 
@@ -204,17 +204,10 @@ def bench_train(repeat: int = 10) -> dict:
     device = default_device()
     train_dir = paths.split_dir("course", "train")
     codes_path = train.latent_codes_path(cfg, "train")
-    class Codes(dict):  # the cached codes; a random code for any instance they lack
-        def __missing__(self, sid):
-            code = self[sid] = np.random.default_rng(int(sid)).normal(size=cfg.ae.latent_dim).astype(np.float32)
-            return code
-
-    code_of = Codes()
+    codes = {}
     if codes_path.exists():
         with np.load(codes_path) as z:
-            code_of.update({int(i): c for i, c in zip(z["shape_ids"], z["codes"])})
-    else:
-        code_of.update({-k: code_of[-k] for k in range(1, 17)})  # a spread for the automatic loss unit
+            codes = {int(i): c for i, c in zip(z["shape_ids"], z["codes"])}
     with tempfile.TemporaryDirectory() as tmp:
         files = sorted(train_dir.glob("scene_*.npz"))[:b] if train_dir.is_dir() else []
         source = "course train split"
@@ -222,9 +215,12 @@ def bench_train(repeat: int = 10) -> dict:
             sample = sorted(paths.sample_dir().glob("course_*.npz"))
             files = [sample[k % len(sample)] for k in range(b)]
             source = "committed sample scenes"
+        rng = np.random.default_rng(0)
         for k, f in enumerate(files):
             Path(tmp, f"scene_{k:05d}.npz").symlink_to(Path(f).resolve())
-        samples = train.NetSamples(tmp, code_of, cfg, augment=True, seed=0)
+            for sid in dataset.load_scene(f)["shape_ids"]:  # a random code for any instance the cache lacks
+                codes.setdefault(int(sid), rng.normal(size=cfg.ae.latent_dim).astype(np.float32))
+        samples = train.NetSamples(tmp, codes, cfg, augment=True, seed=0)
         items = [samples[k] for k in range(b)]  # fills the in-memory cache
         data_s = timeit(lambda: train.collate_net([samples[k] for k in range(b)]), repeat=repeat, warmup=1)
     batch = train._to_device(train.collate_net(items), device)

@@ -211,23 +211,11 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
 
 
-def _log_so3(R: np.ndarray) -> np.ndarray:
-    """The axis-angle vector (3,) of rotation ``R`` (the inverse of :func:`_exp_so3`)."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos))
-    if theta < 1e-9:
-        return np.zeros(3)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if np.pi - theta < 1e-6:  # a half turn: the axis from the symmetric part
-        k = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        k *= np.where(np.sign(w) == 0, 1.0, np.sign(w))
-        return theta * k / np.linalg.norm(k)
-    return theta * w / (2.0 * np.sin(theta))
-
-
 def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.ndarray:
     """``R`` turned back along the geodesic to ``R_ref`` so that it is at most ``max_angle`` (rad) away."""
-    w = _log_so3(R @ R_ref.T)
+    from scipy.spatial.transform import Rotation
+
+    w = Rotation.from_matrix(R @ R_ref.T).as_rotvec()  # axis-angle of the turn from R_ref to R
     angle = float(np.linalg.norm(w))
     if angle <= max_angle:
         return R

@@ -139,8 +139,6 @@ def test_rotation_limit_caps_the_turn(scene):
     assert G.rotation_error_deg(free.R, R0) > 3.0  # unconstrained, ICP turns back most of the 5 degrees
     assert G.rotation_error_deg(capped.R, R0) <= 1.0 + 1e-6 and G.is_rotation(capped.R)
     assert errors(capped.R, capped.t, R, t)[0] > errors(free.R, free.t, R, t)[0]
-    w = np.array([0.3, -1.2, 2.0])
-    assert np.allclose(refine._log_so3(refine._exp_so3(w)), w)
     with pytest.raises(ValueError, match="max_rotation_deg"):
         refine.refine_pose(P, R0, t0, S, depth, K, max_rotation_deg=-1.0)
 
