@@ -218,9 +218,31 @@ def scene_path(out: Path, index: int) -> Path:
 _WORKER: dict = {}
 
 
-def _worker_init(preset_name: str, split: str, seed: int, out: str) -> None:
+def instance_store(cfg: Config, split: str, progress: bool = True) -> Path:
+    """The instance store of a split's shapes (``shapes.build_instance_store``), built once if missing.
+
+    Every generator process loads it instead of building the meshes of the instances it meets.
+    """
+    cats, distractors = instance_seeds(cfg, split)
+    n_per_class = len(next(iter(cats.values())))
+    path = shapes.instance_store_path(split, n_per_class, len(distractors))
+    if not path.exists():
+        jobs = [(c, int(s)) for c, seeds in cats.items() for s in seeds]
+        jobs += [(shapes.DISTRACTOR_ID, int(s)) for s in distractors]
+        shapes.build_instance_store(jobs, path, progress=progress)
+    return path
+
+
+def _worker_init(preset_name: str, split: str, seed: int, out: str, store: str | None = None,
+                 pool_worker: bool = False) -> None:
+    if pool_worker:
+        # One generator process per core: llvmpipe's own raster threads would only compete with the other
+        # worker (measured: 14 % less CPU time per scene with rasterisation in the calling thread).
+        os.environ.setdefault("LP_NUM_THREADS", "0")
     from csnap_lib import render
 
+    if store is not None:
+        shapes.load_instance_store(store)
     cfg = preset(preset_name)
     _WORKER.update(cfg=cfg, split=split, seed=seed, out=Path(out),
                    renderer=render.get_renderer(cfg.render.width, cfg.render.height))
@@ -230,6 +252,17 @@ def _worker_make(index: int) -> int:
     w = _WORKER
     save_scene(scene_path(w["out"], index), make_scene(w["cfg"], w["split"], index, w["seed"], w["renderer"]))
     return index
+
+
+def _pool_context():
+    """Worker processes without an inherited OpenGL context: forked from a clean server process that has
+    imported the generator once (so each later pool starts in a fraction of a second: about 0.5 s instead of
+    2 s for two workers), or spawned where there is no fork server."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["csnap_lib.dataset", "csnap_lib.render"])
+    return ctx
 
 
 def parse_shard(shard: str | None) -> tuple[int, int]:
@@ -263,15 +296,17 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
     todo = [i for i in range(n) if i % num == k - 1 and not scene_path(out, i).exists()]
     mine = sum(1 for i in range(n) if i % num == k - 1)
     if todo:
+        store = str(instance_store(cfg, split, progress=progress))
         bar = tqdm(total=len(todo), desc=f"{preset_name}/{split}", unit="scene", disable=not progress)
         if workers <= 1:
-            _worker_init(preset_name, split, seed, str(out))
+            _worker_init(preset_name, split, seed, str(out), store)
             for i in todo:
                 _worker_make(i)
                 bar.update()
         else:
-            ctx = mp.get_context("spawn")  # a fresh OpenGL context per worker
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(preset_name, split, seed, str(out))) as pool:
+            ctx = _pool_context()
+            with ctx.Pool(workers, initializer=_worker_init,
+                          initargs=(preset_name, split, seed, str(out), store, True)) as pool:
                 for _ in pool.imap_unordered(_worker_make, todo, chunksize=4):
                     bar.update()
         bar.close()

@@ -680,7 +680,12 @@ def make_shape(class_id: int, seed: int) -> Shape:
 
     Cached (``make_shape.cache_clear()`` empties the cache); the result is shared, treat it as read-only.
     ``class_id`` 0 gives a distractor (same as :func:`make_distractor`). Introduced in notebook 02.
+    When an instance store is loaded (:func:`load_instance_store`) and holds the instance, the shape is
+    read from it instead of being built: the same arrays, bit for bit, at a fraction of the cost.
     """
+    stored = _from_store(int(class_id), int(seed))
+    if stored is not None:
+        return stored
     return build_shape(class_id, sample_params(class_id, seed), seed=seed)
 
 
@@ -785,3 +790,105 @@ def shape_bank(split: str, n_per_class: int, cache: bool = True) -> ShapeBank:
             np.savez(f, points=bank.points, class_ids=bank.class_ids, shape_ids=bank.shape_ids,
                      sizes=bank.sizes)
     return bank
+
+
+# ========================================================================================= instance store
+# Building an instance costs about 6 ms (generator, canonicalisation, surface sample); a scene needs 2-7 of
+# them and every worker process of the scene generator would otherwise build each instance it meets again.
+# The instance store keeps the finished meshes, samples and sizes of a split's instances in one file, so
+# that they are built once per machine and loaded by every process (notebook 03).
+_STORE: dict = {}  # (class_id, seed) -> (arrays of a store, instance row, part rows)
+_LOADED: dict = {}  # resolved store path -> number of instances
+
+
+def instance_store_path(split: str, n_per_class: int, n_distractors: int) -> Path:
+    """Cache file of the instance store of a split, keyed by the counts and :data:`GENERATOR_VERSION`."""
+    split_seeds(split, n_per_class)  # validates both
+    return cache_dir() / (f"instances_{split}_n{int(n_per_class)}_d{int(n_distractors)}"
+                          f"_v{GENERATOR_VERSION}.npz")
+
+
+def build_instance_store(jobs, path, progress: bool = True) -> Path:
+    """Build the instances ``jobs`` (a list of ``(class_id, seed)``) and write them to ``path`` atomically.
+
+    The file holds plain arrays (no pickles): per instance its key, size and surface sample; per part its
+    owner, name and slices of one vertex (float64) and one face (int32) table.
+    """
+    from tqdm.auto import tqdm
+
+    jobs = [(int(c), int(s)) for c, s in jobs]
+    if not jobs:
+        raise ValueError("build_instance_store: no instances to store")
+    keys, sizes, points = [], [], []
+    owner, names, vstart, fstart, verts, faces = [], [], [0], [0], [], []
+    for i, (c, s) in enumerate(tqdm(jobs, desc="instance store", leave=False, disable=not progress)):
+        shape = build_shape(c, sample_params(c, s), seed=s)
+        keys.append((c, s))
+        sizes.append(shape.size)
+        points.append(shape.points)
+        for name, part in shape.parts.items():
+            owner.append(i)
+            names.append(name)
+            verts.append(np.asarray(part.vertices, dtype=np.float64))
+            faces.append(np.asarray(part.faces, dtype=np.int32))
+            vstart.append(vstart[-1] + len(part.vertices))
+            fstart.append(fstart[-1] + len(part.faces))
+    with atomic_write(path) as f:
+        np.savez(f, keys=np.array(keys, dtype=np.int64), sizes=np.array(sizes, dtype=np.float64),
+                 points=np.array(points, dtype=np.float32), part_owner=np.array(owner, dtype=np.int64),
+                 part_name=np.array(names), part_vstart=np.array(vstart, dtype=np.int64),
+                 part_fstart=np.array(fstart, dtype=np.int64), vertices=np.concatenate(verts),
+                 faces=np.concatenate(faces), generator_version=np.int64(GENERATOR_VERSION))
+    return Path(path)
+
+
+def load_instance_store(path) -> int:
+    """Let :func:`make_shape` read the instances of the store at ``path``; returns how many it holds.
+
+    A store written by another :data:`GENERATOR_VERSION` or an unreadable file raises ``ValueError``.
+    Instances that are not in any loaded store are still built as usual.
+    """
+    key = str(Path(path).resolve())
+    if key in _LOADED:
+        return _LOADED[key]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: unreadable instance store ({exc})") from exc
+    if int(data.get("generator_version", -1)) != GENERATOR_VERSION:
+        raise ValueError(f"{path}: instance store of generator version {data.get('generator_version')}, "
+                         f"this code is version {GENERATOR_VERSION}")
+    parts_of: dict = {}
+    for p, o in enumerate(data["part_owner"]):
+        parts_of.setdefault(int(o), []).append(p)
+    for i, (c, s) in enumerate(data["keys"]):
+        _STORE[(int(c), int(s))] = (data, i, parts_of.get(i, []))
+    _LOADED[key] = int(len(data["keys"]))
+    return _LOADED[key]
+
+
+def unload_instance_stores() -> None:
+    """Forget every loaded instance store (already returned shapes stay cached by :func:`make_shape`)."""
+    _STORE.clear()
+    _LOADED.clear()
+
+
+def _from_store(class_id: int, seed: int) -> Shape | None:
+    entry = _STORE.get((class_id, seed))
+    if entry is None:
+        return None
+    data, i, part_rows = entry
+    parts = {}
+    for p in part_rows:
+        v0, v1 = data["part_vstart"][p], data["part_vstart"][p + 1]
+        f0, f1 = data["part_fstart"][p], data["part_fstart"][p + 1]
+        parts[str(data["part_name"][p])] = trimesh.Trimesh(
+            data["vertices"][v0:v1].copy(), data["faces"][f0:f1].astype(np.int64), process=False)
+    mesh = trimesh.util.concatenate(list(parts.values()))
+    points = data["points"][i].copy()
+    size = data["sizes"][i].copy()
+    points.flags.writeable = False
+    size.flags.writeable = False
+    return Shape(class_id=class_id, seed=seed, shape_id=shape_id(class_id, seed),
+                 params=dict(sample_params(class_id, seed)), mesh=mesh, parts=parts, points=points, size=size)

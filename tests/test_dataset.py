@@ -33,6 +33,30 @@ def test_same_seed_same_bytes_other_seed_differs(tiny_split, tmp_path):
     assert _md5(dataset.scene_path(other, 0)) != _md5(dataset.scene_path(tiny_split, 0))
 
 
+def test_scenes_from_the_instance_store_equal_scenes_built_from_scratch(tiny_split):
+    from csnap_lib import render, shapes
+
+    store = dataset.instance_store(CFG, "train", progress=False)
+    assert store.exists()  # generate built it
+    shapes.unload_instance_stores()
+    shapes.make_shape.cache_clear()  # every shape below is built by its generator again
+    try:
+        fresh = dataset.make_scene(CFG, "train", 2, 0, render.get_renderer(CFG.render.width, CFG.render.height))
+    finally:
+        shapes.make_shape.cache_clear()
+    saved = dataset.load_scene(dataset.scene_path(tiny_split, 2))
+    assert sorted(fresh) == sorted(saved)
+    for key, value in fresh.items():
+        assert value.tobytes() == saved[key].tobytes(), key
+
+
+def test_worker_processes_write_the_same_bytes(tiny_split, tmp_path):
+    out = tmp_path / "pool"
+    dataset.generate("tiny", "train", 4, 0, out, workers=2, progress=False)  # forked worker processes
+    for i in range(4):
+        assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(tiny_split, i))
+
+
 def test_manifest(tiny_split):
     m = json.loads((tiny_split / "manifest.json").read_text())
     assert m["preset"] == "tiny" and m["split"] == "train" and m["count"] == 6 and m["seed"] == 0

@@ -255,6 +255,41 @@ def test_shape_bank_cache(tmp_path, monkeypatch):
     assert not list(path.parent.glob("*.tmp"))  # the atomic write left no temporary file
 
 
+def test_instance_store_gives_the_same_shapes_bit_for_bit(tmp_path, monkeypatch):
+    monkeypatch.setenv("CSNAP_DATA", str(tmp_path))
+    jobs = [(c, s) for c in ALL_IDS for s in (3, 1004)]
+    path = shapes.instance_store_path("train", 2, 1)
+    assert path.parent == tmp_path / "cache" and f"v{shapes.GENERATOR_VERSION}" in path.name
+    shapes.build_instance_store(jobs, path, progress=False)
+    assert not list(path.parent.glob("*.tmp"))
+    try:
+        assert shapes.load_instance_store(path) == len(jobs)
+        for c, s in jobs:
+            built, stored = _fresh(c, s), shapes._from_store(c, s)
+            assert stored is not None and list(stored.parts) == list(built.parts)
+            for name, part in built.parts.items():
+                assert stored.parts[name].vertices.tobytes() == part.vertices.tobytes()
+                assert stored.parts[name].faces.tobytes() == part.faces.tobytes()
+                assert stored.parts[name].face_normals.tobytes() == part.face_normals.tobytes()
+            assert stored.mesh.vertices.tobytes() == built.mesh.vertices.tobytes()
+            assert stored.mesh.faces.tobytes() == built.mesh.faces.tobytes()
+            assert stored.points.tobytes() == built.points.tobytes() and not stored.points.flags.writeable
+            assert stored.size.tobytes() == built.size.tobytes() and stored.params == built.params
+        assert shapes._from_store(1, 5) is None  # not in the store: built as usual by make_shape
+    finally:
+        shapes.unload_instance_stores()
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["generator_version"] = np.int64(shapes.GENERATOR_VERSION + 1)
+    stale = tmp_path / "stale.npz"
+    np.savez(stale, **arrays)
+    with pytest.raises(ValueError, match="generator version"):
+        shapes.load_instance_store(stale)
+    (tmp_path / "broken.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="unreadable"):
+        shapes.load_instance_store(tmp_path / "broken.npz")
+
+
 # ------------------------------------------------------------------------------- figures (viz.shapes3d)
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # meshcat imports a deprecated zmq module
 def test_plot_frame_is_a_rotation_and_meshcat_page_is_self_contained():
