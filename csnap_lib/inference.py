@@ -279,10 +279,10 @@ class Predictor:
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None):
-        from csnap_lib.models.centersnap import default_device
+        from csnap_lib.models.centersnap import default_device, inference_model
 
         self.device = torch.device(device) if device is not None else default_device()
-        self.model = model.to(self.device).eval()
+        self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
         self.autoencoder = autoencoder.to(self.device).eval()
         self.cfg = cfg
         self.threshold = cfg.net.peak_threshold if threshold is None else float(threshold)

@@ -116,6 +116,33 @@ def test_autocast_context_and_channels_last(model):
     assert (got["params"] - ref["params"]).abs().max().item() <= tol * scale
 
 
+def test_inference_model_matches_the_training_model():
+    torch.manual_seed(1)
+    net = CenterSnap(preset("tiny"))
+    with torch.no_grad():  # non-trivial BatchNorm statistics, so that folding them matters
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+    net.eval()
+    fast = centersnap.inference_model(net, "cpu")
+    bf16 = centersnap.autocast_dtype("cpu") == torch.bfloat16
+    assert fast.backbone.layer1[0].conv1[0].weight.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert fast.rgb_mean.dtype == torch.float32
+    assert net.backbone.layer1[0].conv1[0].weight.dtype == torch.float32  # the original is untouched
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    rgb, depth = _inputs(1, 96, 128, seed=3)
+    with torch.no_grad():
+        ref = net(rgb, depth)
+        got = fast(rgb.contiguous(memory_format=torch.channels_last), depth)
+    for key, r in ref.items():
+        assert got[key].dtype == torch.float32 and got[key].shape == r.shape
+        tol = 0.05 if bf16 else 1e-4  # bf16 keeps ~3 significant digits
+        assert (got[key] - r).abs().max().item() <= tol * r.abs().max().item(), key
+
+
 def test_flop_count_matches_the_order_of_a_resnet18(model):
     flops = centersnap.count_flops(model, 240, 320)
     # ResNet18 costs 1.8 GMAC at 224x224; our padded 320x256 input has 1.63x the pixels, minus its stem

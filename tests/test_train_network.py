@@ -72,6 +72,27 @@ def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
         train.load_network(train.ae_weights_path(preset("tiny")))
 
 
+def test_network_optimiser_is_adam_and_its_state_fits_the_plain_one():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    ref = [p.detach().clone() for p in net.parameters()]
+    plain_net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    plain_net.load_state_dict(net.state_dict())
+    opt, plain = train.make_adam(net.parameters(), 1e-2), torch.optim.Adam(plain_net.parameters(), lr=1e-2)
+    assert isinstance(opt, torch.optim.Adam)
+    x = torch.randn(16, 4)
+    for _ in range(3):
+        for m, o in ((net, opt), (plain_net, plain)):
+            o.zero_grad()
+            m(x).square().mean().backward()
+            o.step()
+    for a, b, r in zip(net.parameters(), plain_net.parameters(), ref):
+        assert not torch.equal(a, r)  # it trained
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)  # as plain Adam, up to rounding
+    plain.load_state_dict(opt.state_dict())  # a checkpoint of one resumes with the other
+    opt.load_state_dict(plain.state_dict())
+
+
 def test_color_jitter_keeps_the_image_plausible(rng):
     img = (rng.uniform(0, 255, size=(24, 32, 3))).astype(np.uint8)
     out = train.color_jitter(img, rng)

@@ -116,8 +116,9 @@ class CenterSnap(nn.Module):
     def features(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         """The backbone's feature maps (``C2``-``C5``, ``P3``-``P5``) of the padded, normalised input."""
         self.check_inputs(rgb, depth)
-        x_rgb, x_d = self.normalise(rgb, depth)
-        return self.backbone(self.pad(x_rgb), self.pad(x_d))
+        x_rgb, x_d = self.normalise(rgb.float(), depth.float())  # in fp32: depth in bf16 would lose mm
+        dtype = self.backbone.rgb_stem.conv[0].weight.dtype  # bf16 for an inference_model, else fp32
+        return self.backbone(self.pad(x_rgb).to(dtype), self.pad(x_d).to(dtype))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         """All output maps, float32, cropped to ``(H/8, W/8)`` (see the module docstring)."""
@@ -176,6 +177,24 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
                 new = new.to(memory_format=torch.channels_last)
             seq[i], seq[i + 1] = new, nn.Identity()
     return folded
+
+
+def inference_model(model: nn.Module, device=None) -> nn.Module:
+    """The fastest inference copy of ``model``: BatchNorm folded (:func:`fold_batchnorm`), ``channels_last``,
+    and on CPUs with native bf16 the weights stored in bf16 (notebook 05).
+
+    bf16 autocast, which training uses, casts every weight to bf16 again at every call (24 MB written per
+    forward pass for 11.9 M parameters); storing them in bf16 once does the same arithmetic without the
+    casts. The input normalisation stays in fp32 and every output comes back as fp32. Elsewhere (fp32 CPUs,
+    CUDA) the copy keeps fp32 weights and is meant to run under :func:`autocast_context` as before.
+    """
+    device = default_device() if device is None else torch.device(device)
+    fast = prepare_model(fold_batchnorm(model), device)
+    if device.type == "cpu" and autocast_dtype(device) == torch.bfloat16:
+        fast = fast.to(torch.bfloat16)
+        for name, buf in list(fast.named_buffers(recurse=False)):
+            setattr(fast, name, buf.float())  # the ImageNet mean / std stay fp32
+    return fast
 
 
 def autocast_dtype(device=None) -> torch.dtype | None:
