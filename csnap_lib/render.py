@@ -55,6 +55,28 @@ def _fix_msaa() -> None:
 
 _fix_msaa()
 
+
+def _fix_draw_order() -> None:
+    """Draw meshes in a reproducible order: pyrender sorts opaque meshes back to front by the distance of
+    their origins and leaves ties (the parts of one object share a pose) in the iteration order of a set of
+    nodes, which changes from run to run. Where two parts touch, the first one drawn wins the depth test,
+    so a few pixels of 2 % of the scenes changed between runs. Ties now keep the order the items were given."""
+    renderer_cls = pyrender.renderer.Renderer
+    if getattr(renderer_cls._sorted_mesh_nodes, "_csnap_ordered", False):
+        return
+
+    def sorted_mesh_nodes(self, scene):
+        cam = scene.get_pose(scene.main_camera_node)[:3, 3]
+        nodes = sorted(scene.mesh_nodes, key=lambda n: (-float(np.linalg.norm(scene.get_pose(n)[:3, 3] - cam)),
+                                                        getattr(n, "_csnap_order", 0), n.name or ""))
+        return [n for n in nodes if not n.mesh.is_transparent] + [n for n in nodes if n.mesh.is_transparent]
+
+    sorted_mesh_nodes._csnap_ordered = True
+    renderer_cls._sorted_mesh_nodes = sorted_mesh_nodes
+
+
+_fix_draw_order()
+
 ZNEAR = 0.05
 ZFAR = 20.0
 # OpenCV camera (y down, z forward) -> OpenGL camera (y up, z backward)
@@ -164,6 +186,7 @@ class Renderer:
                 raise ValueError(f"render: item {i} T_cam_obj must be 4x4, got {T.shape}")
             T[:3, :3] = T[:3, :3] * float(item.scale)
             node = scene.add(self._pyrender_mesh(item, key), pose=T)
+            node._csnap_order = i  # ties in pyrender's depth sorting keep the items' order (_fix_draw_order)
             seg_map[node] = _label_color(i + 1)
         for light in lights or [Light(np.eye(4))]:
             cls = pyrender.DirectionalLight if light.kind == "directional" else pyrender.PointLight

@@ -67,6 +67,25 @@ def test_occlusion_labels():
     assert out.labels[0, 0] == 0 and out.depth[0, 0] == 0
 
 
+def test_coincident_surfaces_draw_in_the_order_given():
+    """Two parts of one object share a pose; where their surfaces coincide the first item wins, every time
+    (pyrender alone left the order of such ties to the iteration order of a set)."""
+    K = g.intrinsics(W, H)
+    T = g.make_pose(np.eye(3), [0, 0, 0.8])
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    junk = []
+    for trial in range(6):
+        items = [render.RenderItem(box, T, color=(1, 0, 0)), render.RenderItem(box.copy(), T, color=(0, 0, 1))]
+        if trial % 2:
+            items = items[::-1]
+        out = render.render(items, K, W, H)
+        first_red = trial % 2 == 0
+        assert out.labels[H // 2, W // 2] == 1
+        r, b = out.rgb[H // 2, W // 2, 0], out.rgb[H // 2, W // 2, 2]
+        assert (r > b) == first_red, trial
+        junk.append([object() for _ in range(97 * (trial + 1))])  # other node ids (and set orders) next time
+
+
 def test_numpy2_fix_is_in_place():
     """pyrender 0.1.45 uses np.infty; without csnap_lib.render's fix Mesh.bounds raises AttributeError."""
     import pyrender
