@@ -45,7 +45,7 @@ def bench_render(n: int = 200, workers: int = 2) -> dict:
 
     cfg = preset("course")
     t0 = time.perf_counter()
-    store_existed = dataset.shapes.instance_store_path("train", cfg.shapes.n_train, dataset.N_DISTRACTORS["train"]).exists()
+    store_existed = dataset.instance_store_path(cfg, "train").exists()
     dataset.instance_store(cfg, "train", progress=False)  # built once per machine (about 6 s), then reused
     store_s = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:

@@ -218,15 +218,20 @@ def scene_path(out: Path, index: int) -> Path:
 _WORKER: dict = {}
 
 
+def instance_store_path(cfg: Config, split: str) -> Path:
+    """Where :func:`instance_store` keeps the instances of a split of preset ``cfg``."""
+    cats, distractors = instance_seeds(cfg, split)
+    return shapes.instance_store_path(split, len(next(iter(cats.values()))), len(distractors))
+
+
 def instance_store(cfg: Config, split: str, progress: bool = True) -> Path:
     """The instance store of a split's shapes (``shapes.build_instance_store``), built once if missing.
 
     Every generator process loads it instead of building the meshes of the instances it meets.
     """
-    cats, distractors = instance_seeds(cfg, split)
-    n_per_class = len(next(iter(cats.values())))
-    path = shapes.instance_store_path(split, n_per_class, len(distractors))
+    path = instance_store_path(cfg, split)
     if not path.exists():
+        cats, distractors = instance_seeds(cfg, split)
         jobs = [(c, int(s)) for c, seeds in cats.items() for s in seeds]
         jobs += [(shapes.DISTRACTOR_ID, int(s)) for s in distractors]
         shapes.build_instance_store(jobs, path, progress=progress)

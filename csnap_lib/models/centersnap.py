@@ -181,7 +181,7 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
 
 def inference_model(model: nn.Module, device=None) -> nn.Module:
     """The fastest inference copy of ``model``: BatchNorm folded (:func:`fold_batchnorm`), ``channels_last``,
-    and on CPUs with native bf16 the weights stored in bf16 (notebook 05).
+    and on CPUs with native bf16 the weights stored in bf16 (``inference.Predictor`` runs it; notebook 08).
 
     bf16 autocast, which training uses, casts every weight to bf16 again at every call (24 MB written per
     forward pass for 11.9 M parameters); storing them in bf16 once does the same arithmetic without the
