@@ -9,6 +9,7 @@ from csnap_lib.config import PRESET_NAMES, preset
 from csnap_lib.models import centersnap
 from csnap_lib.models.backbone import ResNet18FPN
 from csnap_lib.models.centersnap import CenterSnap
+from csnap_lib.models.heads import FusedMergeHeads
 from csnap_lib.targets import NUM_CLASSES, PARAM_DIM
 
 
@@ -141,6 +142,16 @@ def test_inference_model_matches_the_training_model():
         assert got[key].dtype == torch.float32 and got[key].shape == r.shape
         tol = 0.05 if bf16 else 1e-4  # bf16 keeps ~3 significant digits
         assert (got[key] - r).abs().max().item() <= tol * r.abs().max().item(), key
+    # the four heads run fused; the separate heads of the same copy give the same maps
+    assert isinstance(fast.fused_heads, FusedMergeHeads)
+    with torch.no_grad():
+        fused, fast.fused_heads = fast.fused_heads, None
+        separate = fast(rgb.contiguous(memory_format=torch.channels_last), depth)
+        fast.fused_heads = fused
+    for key, r in separate.items():
+        assert (got[key] - r).abs().max().item() <= 1e-5 * max(1.0, r.abs().max().item()), key
+    with pytest.raises(ValueError, match="fold"):
+        FusedMergeHeads([net.heatmap_head, net.depth_head])  # BatchNorm still in place
 
 
 def test_flop_count_matches_the_order_of_a_resnet18(model):

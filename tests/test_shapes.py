@@ -262,6 +262,7 @@ def test_instance_store_gives_the_same_shapes_bit_for_bit(tmp_path, monkeypatch)
     assert path.parent == tmp_path / "cache" and f"v{shapes.GENERATOR_VERSION}" in path.name
     shapes.build_instance_store(jobs, path, progress=False)
     assert not list(path.parent.glob("*.tmp"))
+    shapes.unload_instance_stores()  # stores loaded by earlier tests in this process would also answer
     try:
         assert shapes.load_instance_store(path) == len(jobs)
         for c, s in jobs:

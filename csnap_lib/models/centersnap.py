@@ -43,7 +43,7 @@ from torch import nn
 
 from csnap_lib.config import net_config
 from csnap_lib.models.backbone import ResNet18FPN
-from csnap_lib.models.heads import MergeHead
+from csnap_lib.models.heads import FusedMergeHeads, MergeHead
 from csnap_lib.targets import NUM_CLASSES, PARAM_DIM, SCALE, TRANSLATION
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -77,6 +77,7 @@ class CenterSnap(nn.Module):
         self.params_head = MergeHead(c, hc, PARAM_DIM)
         self.depth_head = MergeHead(c, hc, 1)
         self.semantic_head = MergeHead(c, hc, NUM_CLASSES)
+        self.fused_heads = None  # inference_model sets a FusedMergeHeads of the four heads
         with torch.no_grad():  # start near typical values: z ~ 1 m, s ~ 0.2 m, depth ~ 1 m
             self.params_head.predictor.bias[TRANSLATION.stop - 1] = TYPICAL_Z_M
             self.params_head.predictor.bias[SCALE.start] = TYPICAL_SCALE_M
@@ -125,12 +126,15 @@ class CenterSnap(nn.Module):
         feats = self.features(rgb, depth)
         pyramid = [feats["P3"], feats["P4"], feats["P5"]]
         ho, wo = rgb.shape[-2] // self.stride, rgb.shape[-1] // self.stride
-        out = {
-            "heatmap": self.heatmap_head(pyramid),  # (B, 1, H/8, W/8)
-            "params": self.params_head(pyramid),  # (B, 141, H/8, W/8)
-            "depth": self.depth_head(pyramid),  # (B, 1, H/8, W/8)
-            "semantic": self.semantic_head(pyramid),  # (B, 7, H/8, W/8)
-        }
+        if self.fused_heads is not None:
+            out = dict(zip(OUTPUT_KEYS, self.fused_heads(pyramid)))
+        else:
+            out = {
+                "heatmap": self.heatmap_head(pyramid),  # (B, 1, H/8, W/8)
+                "params": self.params_head(pyramid),  # (B, 141, H/8, W/8)
+                "depth": self.depth_head(pyramid),  # (B, 1, H/8, W/8)
+                "semantic": self.semantic_head(pyramid),  # (B, 7, H/8, W/8)
+            }
         return {k: v[..., :ho, :wo].float() for k, v in out.items()}
 
 
@@ -181,7 +185,8 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
 
 def inference_model(model: nn.Module, device=None) -> nn.Module:
     """The fastest inference copy of ``model``: BatchNorm folded (:func:`fold_batchnorm`), ``channels_last``,
-    and on CPUs with native bf16 the weights stored in bf16 (``inference.Predictor`` runs it; notebook 08).
+    and on CPUs with native bf16 the weights stored in bf16, and the four heads run as one
+    :class:`~csnap_lib.models.heads.FusedMergeHeads` (``inference.Predictor`` runs it; notebook 08).
 
     bf16 autocast, which training uses, casts every weight to bf16 again at every call (24 MB written per
     forward pass for 11.9 M parameters); storing them in bf16 once does the same arithmetic without the
@@ -194,6 +199,8 @@ def inference_model(model: nn.Module, device=None) -> nn.Module:
         fast = fast.to(torch.bfloat16)
         for name, buf in list(fast.named_buffers(recurse=False)):
             setattr(fast, name, buf.float())  # the ImageNet mean / std stay fp32
+    if isinstance(fast, CenterSnap):
+        fast.fused_heads = FusedMergeHeads([getattr(fast, f"{k}_head") for k in OUTPUT_KEYS])
     return fast
 
 

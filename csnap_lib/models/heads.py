@@ -66,3 +66,49 @@ class MergeHead(nn.Module):
             y = branch(F.relu(f))  # (B, head_channels, H/8, W/8)
             out = y if out is None else out + y
         return self.predictor(out)  # (B, out_channels, H/8, W/8)
+
+
+class FusedMergeHeads(nn.Module):
+    """Several :class:`MergeHead` s of one network as one module, for inference (notebook 08).
+
+    All heads read the same pyramid, so each level's first convolution of every head can run as one
+    convolution with the heads' filters stacked (64 -> 4 x 64 channels), the second P5 convolution as one
+    grouped convolution, and each bilinear upsampling once for all heads; only the 1x1 predictors stay
+    separate. Same arithmetic as the separate heads, in fewer and larger operations. Build it from heads
+    whose BatchNorm layers are folded (``centersnap.fold_batchnorm``); ``forward`` returns the list of the
+    heads' outputs in order.
+    """
+
+    def __init__(self, heads):
+        super().__init__()
+        heads = list(heads)
+        if not heads or any(len(h.branches) != 3 for h in heads):
+            raise ValueError("FusedMergeHeads: expects MergeHeads with 3 pyramid levels")
+        convs = [[seq[0] for seq in h.branches[2] if isinstance(seq, nn.Sequential)] for h in heads]
+        if any(not isinstance(h.branches[lv][0][1], nn.Identity) for h in heads for lv in range(3)):
+            raise ValueError("FusedMergeHeads: fold the BatchNorm layers first (centersnap.fold_batchnorm)")
+        self.head_channels = heads[0].predictor.in_channels
+        self.level_convs = nn.ModuleList([_stacked([h.branches[lv][0][0] for h in heads]) for lv in range(3)])
+        self.p5_second = _stacked([c[1] for c in convs], groups=len(heads))
+        self.predictors = nn.ModuleList([h.predictor for h in heads])
+
+    def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
+        up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        y = F.relu(self.level_convs[0](F.relu(feats[0])))  # P3 branch, (B, n x hc, H/8, W/8)
+        y = y + up(F.relu(self.level_convs[1](F.relu(feats[1]))))  # P4 branch
+        y = y + up(F.relu(self.p5_second(up(F.relu(self.level_convs[2](F.relu(feats[2])))))))  # P5 branch
+        hc = self.head_channels
+        return [p(y[:, k * hc:(k + 1) * hc]) for k, p in enumerate(self.predictors)]
+
+
+def _stacked(convs, groups: int = 1) -> nn.Conv2d:
+    """One convolution computing all of ``convs`` (same input when ``groups == 1``; one input slice each
+    when ``groups == len(convs)``), their outputs stacked along the channels."""
+    c0 = convs[0]
+    c_in = c0.in_channels * (len(convs) if groups > 1 else 1)
+    new = nn.Conv2d(c_in, c0.out_channels * len(convs), c0.kernel_size, c0.stride, c0.padding, groups=groups,
+                    bias=True)
+    with torch.no_grad():
+        new.weight.copy_(torch.cat([c.weight for c in convs]))
+        new.bias.copy_(torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_channels) for c in convs]))
+    return new.to(device=c0.weight.device, dtype=c0.weight.dtype, memory_format=torch.channels_last)
