@@ -91,9 +91,10 @@ class FusedMergeHeads(nn.Module):
         self.level_convs = nn.ModuleList([_stacked([h.branches[lv][0][0] for h in heads]) for lv in range(3)])
         self.p5_second = _stacked([c[1] for c in convs], groups=len(heads))
         self.predictors = nn.ModuleList([h.predictor for h in heads])
+        self.upsample = next(m for m in heads[0].branches[1] if isinstance(m, nn.Upsample))  # the heads' own
 
     def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
-        up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        up = self.upsample
         y = F.relu(self.level_convs[0](F.relu(feats[0])))  # P3 branch, (B, n x hc, H/8, W/8)
         y = y + up(F.relu(self.level_convs[1](F.relu(feats[1]))))  # P4 branch
         y = y + up(F.relu(self.p5_second(up(F.relu(self.level_convs[2](F.relu(feats[2])))))))  # P5 branch
