@@ -85,6 +85,8 @@ class NetConfig:
     warmup_steps: int = 200
     epochs: int = 8
     patience: int = 4  # early stopping on the validation loss
+    p_clean_depth: float = 0.5  # share of training samples whose input depth is left clean (the rest get
+    # depth_noise): a network trained on noisy depth only reads clean depth 1.7 cm too close (notebook 07)
     num_workers: int = 0  # data in the training process: on 2 cores, loader workers slow torch down (OpenMP)
     heatmap_sigma_scale: float = 0.25  # sigma (px) = this x projected object diameter (px)
     mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value

@@ -28,6 +28,8 @@ import torch.nn.functional as F
 
 from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
+TRANSLATION_MODES = ("peak", "regressed")
+
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
     t = torch.as_tensor(x).detach()
@@ -91,6 +93,27 @@ def extract_peaks(heatmap, threshold: float = 0.3, nms_kernel: int = 3, max_peak
         if len(peaks) >= max_peaks:
             break
     return peaks
+
+
+def subcell_offsets(heatmap, peaks) -> np.ndarray:
+    """Sub-cell position of each peak: ``(K, 2)`` offsets ``(d_row, d_col)`` in cells, each in [-0.5, 0.5].
+
+    A parabola through the peak cell and its two neighbours along each axis, vertex taken as the offset (the
+    usual sub-pixel refinement of a sampled maximum); 0 on the map border or a flat neighbourhood (notebook 08).
+    """
+    h = _as_2d_tensor(heatmap, "heatmap").double().numpy()
+    out = np.zeros((len(peaks), 2))
+    H, W = h.shape
+    for k, p in enumerate(peaks):
+        r, c = int(p[0]), int(p[1])
+        for axis, (lo, hi) in enumerate((((r - 1, c), (r + 1, c)), ((r, c - 1), (r, c + 1)))):
+            if not (0 <= lo[0] < H and 0 <= lo[1] < W and 0 <= hi[0] < H and 0 <= hi[1] < W):
+                continue
+            a, b, cc = h[lo], h[r, c], h[hi]
+            den = a - 2.0 * b + cc
+            if den < -1e-12:  # a proper maximum
+                out[k, axis] = float(np.clip(0.5 * (a - cc) / den, -0.5, 0.5))
+    return out
 
 
 def _peak_index(peaks, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,10 +299,21 @@ class Predictor:
     ``Predictor(model, autoencoder, cfg)``; :meth:`from_cache` loads the cached weights of a preset.
     The network runs at the resolution it was trained at (``cfg.image_size``): other image sizes are resized
     to it, with the intrinsics scaled the same way, and the detections are reported in the input's pixels.
+
+    ``translation``: ``"regressed"`` takes the three translation channels at the peak as they are (the paper);
+    ``"peak"`` (default) keeps the regressed depth ``t_z`` but places the centre on the viewing ray through the
+    heatmap peak, refined below the cell size (:func:`subcell_offsets`): the heatmap is centred on the
+    projection of ``t`` (``targets``, scale mode), and a convolutional network localises a peak better than
+    it regresses an absolute position in metres (measured on the validation split in notebook 08).
     """
 
-    def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None):
+    def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
+                 translation: str = "peak"):
         from csnap_lib.models.centersnap import default_device, inference_model
+
+        if translation not in TRANSLATION_MODES:
+            raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
+        self.translation = translation
 
         self.device = torch.device(device) if device is not None else default_device()
         self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
@@ -339,14 +373,18 @@ class Predictor:
         t0 = time.perf_counter()
         out = self.maps(rgb, depth)
         t1 = time.perf_counter()
-        dets = self.decode(out, scale_back=(1 / sx, 1 / sy))
+        dets = self.decode(out, scale_back=(1 / sx, 1 / sy), K=K_net)
         t2 = time.perf_counter()
         self.timings = {"network_ms": 1000 * (t1 - t0), "reconstruction_ms": 1000 * (t2 - t1)}
         return dets
 
     @torch.no_grad()
-    def decode(self, out: dict, scale_back=(1.0, 1.0)) -> list:
-        """Output maps -> detections: peaks, vectors, SVD+, classes, decoded and posed shapes."""
+    def decode(self, out: dict, scale_back=(1.0, 1.0), K=None) -> list:
+        """Output maps -> detections: peaks, vectors, SVD+, classes, decoded and posed shapes.
+
+        ``K``: the intrinsics at the network's resolution (default: the training camera's), used by the
+        ``"peak"`` translation.
+        """
         from csnap_lib import geometry
 
         peaks = extract_peaks(out["heatmap"][0, 0], threshold=self.threshold)
@@ -354,6 +392,14 @@ class Predictor:
             return []
         vec = read_vectors(out["params"][0], peaks)  # (K, 141)
         code, R, t, s = split_params(vec)
+        if self.translation == "peak":
+            h, w = self.cfg.image_size
+            K = geometry.intrinsics(w, h) if K is None else np.asarray(K, dtype=np.float64)
+            stride = self.cfg.net.output_stride
+            off = subcell_offsets(out["heatmap"][0, 0], peaks)  # (K, 2) rows, cols
+            uv = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride) + stride * off[:, ::-1]
+            rays = np.concatenate([uv, np.ones((len(peaks), 1))], axis=1) @ np.linalg.inv(K).T  # (K, 3), z = 1
+            t = (rays * t[:, 2:3]).astype(t.dtype)  # the regressed depth along the peak's viewing ray
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
         pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks])

@@ -360,8 +360,9 @@ class NetSamples:
     """Training samples of the network: scene files -> (input, ground-truth maps) (notebook 07).
 
     Item ``k`` reads scene ``order[k]``, builds its maps with ``targets.build_targets`` from the frozen
-    encoder's ``codes``, and with ``augment`` corrupts the input depth (``depth_noise``) and jitters the
-    colour with a generator seeded by ``(seed, epoch, scene index)``, so a resumed run sees the same data.
+    encoder's ``codes``, and with ``augment`` corrupts the input depth (``depth_noise``; a share
+    ``NetConfig.p_clean_depth`` of the samples keeps it clean) and jitters the colour with a generator
+    seeded by ``(seed, epoch, scene index)``, so a resumed run sees the same data.
     :meth:`set_epoch` reshuffles (deterministically) and draws new augmentations.
     """
 
@@ -402,7 +403,8 @@ class NetSamples:
         rgb, depth = scene["rgb"], scene["depth"]
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, index])
-            depth = depth_noise.add_depth_noise(depth, rng)
+            if rng.random() >= self.cfg.net.p_clean_depth:  # else the input keeps the clean depth
+                depth = depth_noise.add_depth_noise(depth, rng)
             rgb = color_jitter(rgb, rng)
         return {"rgb": np.ascontiguousarray(rgb.transpose(2, 0, 1)),  # (3, H, W) uint8
                 "input_depth": depth[None].astype(np.float32),  # (1, H, W) m, noisy when augmenting

@@ -18,7 +18,7 @@ CFG = preset("tiny")
 SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 
 
-def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2):
+def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak"):
     """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``."""
     model = CenterSnap(CFG)
     with torch.no_grad():
@@ -29,7 +29,7 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2):
         model.params_head.predictor.bias[TRANSLATION] = torch.tensor(t)
         model.params_head.predictor.bias[SCALE] = s
         model.semantic_head.predictor.bias[4] = 5.0  # "can" everywhere
-    pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG)
+    pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation)
     if peak_cell is not None:
         original = pred.maps
 
@@ -60,9 +60,14 @@ def test_a_planted_peak_becomes_a_documented_record():
     d = dets[0]
     assert d.class_name == "can" and d.class_id == 4 and np.isclose(d.score, 0.9)
     assert geometry.is_rotation(d.R) and np.allclose(d.R, np.eye(3), atol=1e-3)
-    # bf16 autocast (on CPUs with native bf16) rounds the outputs to ~3 significant digits
-    assert np.allclose(d.t, [0.05, -0.02, 0.9], atol=5e-3) and np.isclose(d.s, 0.2, atol=2e-3)
+    # bf16 autocast (on CPUs with native bf16) rounds the outputs to ~3 significant digits; the default
+    # "peak" translation keeps the regressed depth on the ray through the peak (a lone cell: its centre)
     assert np.allclose(d.pixel, [9 * 8 + 3.5, 7 * 8 + 3.5])
+    ray = np.linalg.inv(geometry.intrinsics(160, 120)) @ np.array([9 * 8 + 3.5, 7 * 8 + 3.5, 1.0])
+    assert np.allclose(d.t, 0.9 * ray, atol=5e-3) and np.isclose(d.s, 0.2, atol=2e-3)
+    d_reg = inference.predict(rgb, depth, geometry.intrinsics(160, 120),
+                              predictor=_planted_predictor(peak_cell=(7, 9), translation="regressed"))[0]
+    assert np.allclose(d_reg.t, [0.05, -0.02, 0.9], atol=5e-3)  # the paper's: the channels as they are
     assert d.points_canon.shape == (CFG.ae.n_out_points, 3) and d.code.shape == (128,)
     assert np.allclose(d.points_cam, d.points_canon @ (d.s * d.R).T + d.t, atol=1e-5)
     assert np.allclose(d.box_cam, geometry.box_corners(d.size) @ (d.s * d.R).T + d.t, atol=1e-6)
@@ -143,3 +148,9 @@ def test_reconstruction_views_are_offline_and_static():
     assert "src=\"http" not in html and "<link" not in html  # no external scripts or stylesheets: works offline
     fig = scene3d.plot_reconstruction(dets, scene=scene)
     assert len(fig.axes) == 2
+
+
+def test_translation_mode_is_checked():
+    model = CenterSnap(CFG)
+    with pytest.raises(ValueError, match="translation must be one of"):
+        inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation="ray")

@@ -116,3 +116,22 @@ def test_cell_to_pixel_inverts_cell_centres():
     px = inference.cell_to_pixel([2], [3], 8)
     np.testing.assert_array_equal(px[0], [u[2, 3], v[2, 3]])
     np.testing.assert_array_equal(px[0], [27.5, 19.5])
+
+
+def test_subcell_offsets_recover_a_fractional_centre():
+    u, v = np.meshgrid(np.arange(40), np.arange(30))
+    heat = np.zeros((30, 40))
+    truth = [(10.3, 20.0), (5.0, 7.42), (20.6, 30.2)]  # (row, col) of Gaussians centred between cells
+    for r, c in truth:
+        heat = np.maximum(heat, np.exp(-((u - c) ** 2 + (v - r) ** 2) / (2 * 1.5**2)))
+    peaks = inference.extract_peaks(heat, threshold=0.3)
+    off = inference.subcell_offsets(heat, peaks)
+    assert off.shape == (3, 2) and np.all(np.abs(off) <= 0.5)
+    found = sorted((p[0] + o[0], p[1] + o[1]) for p, o in zip(peaks, off))
+    assert np.allclose(found, sorted(truth), atol=0.08)  # vs. 0.5 cell from the cell alone
+    # on the border an axis stays at the cell; a two-cell plateau puts the top half-way between them;
+    # a flat neighbourhood (no maximum) stays at the cell
+    flat = np.zeros((5, 5)); flat[0, 2] = 1.0; flat[3, 3] = flat[3, 4] = 0.8
+    assert np.allclose(inference.subcell_offsets(flat, [(0, 2, 1.0)]), [[0.0, 0.0]])
+    assert np.allclose(inference.subcell_offsets(flat, [(3, 3, 0.8)]), [[0.0, 0.5]])
+    assert np.allclose(inference.subcell_offsets(np.ones((5, 5)), [(2, 2, 1.0)]), [[0.0, 0.0]])
