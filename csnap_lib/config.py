@@ -81,7 +81,7 @@ class NetConfig:
     head_channels: int = 64
     output_stride: int = 8  # R in the paper
     batch_size: int = 8
-    lr: float = 1e-3
+    lr: float = 2e-3  # Adam; in equal 1000-step runs 1e-3 found 27 % of the validation objects, 2e-3 46 %
     warmup_steps: int = 200
     epochs: int = 8
     patience: int = 4  # early stopping on the validation loss
@@ -94,14 +94,15 @@ class NetConfig:
     lambda_heat: float = 100.0  # paper weights (Sec. III-D)
     lambda_o3d: float = 1.0
     lambda_depth: float = 1.0
-    lambda_sem: float = 1.0
+    lambda_sem: float = 10.0  # the course's semantic head (not in the paper): its cross-entropy, mostly over
+    # background cells, is ~0.2 at the end of training; at weight 1 it was the smallest term by far
     heatmap_mode: str = "scale"  # "scale" (paper: sigma from object size) or "mask_cov" (official code)
     heatmap_min_sigma_px: float = 6.0  # floor on the scale-based sigma, so every peak survives the grid
     min_visible_pixels: int = 30  # fewer visible pixels -> no peak (given at 320x240, scaled with area)
     max_peaks: int = 20  # inference: at most this many detections per image
     latent_unit: float = 0.0  # loss units of the 141 channels (errors are measured in these, Huber delta 1);
     # latent 0 = automatic: a tenth of the spread of the auto-encoder's codes (targets.latent_unit)
-    rotation_unit: float = 0.1
+    rotation_unit: float = 0.033  # an entry error of 0.033 is a turn of about 2 degrees
     translation_unit_m: float = 0.01
     scale_unit_m: float = 0.01
     depth_unit_m: float = 0.01  # loss unit of the auxiliary depth

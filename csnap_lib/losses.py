@@ -100,13 +100,14 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
 
 # ---- CenterSnap network ---------------------------------------------------------------------------
 # Paper Sec. III-D: L = lambda_inst L_inst + lambda_O3d L_O3d + lambda_D L_D with weights 100, 1, 1; the course
-# adds lambda_sem L_sem (weight 1) for the semantic head that names each detection's class.
+# adds lambda_sem L_sem (weight 10) for the semantic head that names each detection's class (at weight 1 its
+# cross-entropy, ~0.2 late in training, was the smallest term by far and the classes were learnt last).
 #
 # Units of the 141 channels. Translation in metres (errors of centimetres) and rotation entries in [-1, 1]
 # live on scales far from the shape codes, so a plain loss over the 141 numbers would weigh them by accident.
 # The course measures every error in its group's *unit* (NetConfig: latent_unit, rotation_unit,
-# translation_unit_m, scale_unit_m; by default a tenth of the codes' spread (targets.latent_unit), 0.1, 1 cm,
-# 1 cm): the Huber loss with delta = 1 on
+# translation_unit_m, scale_unit_m; by default a tenth of the codes' spread (targets.latent_unit), 0.033 (a
+# turn of about 2 degrees), 1 cm, 1 cm): the Huber loss with delta = 1 on
 # (prediction - target) / unit, averaged over the masked cells and the group's channels, so each of the four
 # groups contributes on its own scale, whatever its number of channels. An error of one unit is where the loss
 # turns from quadratic to linear.

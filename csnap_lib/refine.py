@@ -19,7 +19,7 @@ code does not contain it, so this module is the course's own version, kept short
    Huber point-to-plane distance from every observed point (a fixed set) to its nearest compatible model
    point. The last iterate is returned if it scores within 5 % of the best pose seen, else the best one;
    the input pose is kept unless the score went down.
-6. **Stay local.** The rotation may turn at most ``max_rotation_deg`` (default 5) away from the input; ICP
+6. **Stay local.** The rotation may turn at most ``max_rotation_deg`` (default 2) away from the input; ICP
    refines a pose, it cannot turn round one that faces the wrong way, and without the cap it would try.
 
 Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
@@ -224,7 +224,7 @@ def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.nd
 
 # ------------------------------------------------------------------------------------------- the ICP
 def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
-                max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 5.0,
+                max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
                 exclude_mask=None, history: list | None = None) -> RefineResult:
     """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 09).
 
@@ -234,8 +234,10 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
     Huber threshold (m) of the robust weights, ``max_corr_dist`` the largest accepted model-to-observed
     distance (m). ``max_rotation_deg`` (None: no limit) caps how far the refined rotation may turn away from the
     input one: ICP is a local method, and a pose whose orientation is already wrong can be fitted more tightly
-    to the depth while turning further from the truth. The default, 5 degrees, was chosen on the course
-    validation split (5deg5cm of the refined poses: 26.2 without a cap, 30.3 / 31.0 / 26.8 with 3 / 5 / 10). The returned pose never explains the observed depth worse than the input does (see
+    to the depth while turning further from the truth. The default, 2 degrees, was chosen on the course
+    validation split (5deg5cm of the refined poses of the course model: 42.0 without a cap, 43.4 / 46.3 / 43.0 /
+    40.7 with 0 / 2 / 5 / 10, direct 42.2; an earlier, less trained model preferred 5: 26.2 without a cap,
+    30.3 / 31.0 / 26.8 with 3 / 5 / 10). The returned pose never explains the observed depth worse than the input does (see
     the module docstring); without enough observed points the input pose comes back with NaN RMSEs. See
     :class:`RefineResult`. Pass a list as ``history`` to receive one dict per pose tried (``R``, ``t``,
     ``cost``, ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.

@@ -124,7 +124,7 @@ def test_recovers_a_small_perturbation(scene):
     for _ in range(3):
         R0, t0 = perturb(R, t, rng)
         assert errors(R0, t0, R, t) == pytest.approx((5.0, 15.0))
-        res = refine.refine_pose(P, R0, t0, S, depth, K)
+        res = refine.refine_pose(P, R0, t0, S, depth, K, max_rotation_deg=None)  # plain ICP, no cap
         rot, trans = errors(res.R, res.t, R, t)
         assert rot < 1.0 and trans < 3.0, (rot, trans)
         assert res.accepted and res.rmse_after < 0.5 * res.rmse_before and res.n_inliers > 100
@@ -160,7 +160,7 @@ def test_survives_20_percent_outliers(scene):
     region[hit] += rng.uniform(-0.05, 0.05, size=int(hit.sum())).astype(np.float32)  # spikes of up to 5 cm
     for _ in range(2):
         R0, t0 = perturb(R, t, rng)
-        res = refine.refine_pose(P, R0, t0, S, noisy, K)
+        res = refine.refine_pose(P, R0, t0, S, noisy, K, max_rotation_deg=None)
         rot, trans = errors(res.R, res.t, R, t)
         assert rot < 1.5 and trans < 3.0, (rot, trans)
 
@@ -178,7 +178,7 @@ def test_occlusion_by_a_neighbour_in_front():
     rng = np.random.default_rng(4)
     for _ in range(3):
         R0, t0 = perturb(R, t, rng)
-        res = refine.refine_pose(P, R0, t0, S, depth, K)
+        res = refine.refine_pose(P, R0, t0, S, depth, K, max_rotation_deg=None)
         rot, trans = errors(res.R, res.t, R, t)
         assert rot < 1.5 and trans < 3.0, (rot, trans)
 
@@ -254,7 +254,7 @@ def test_refine_detections_two_boxes():
     raw = 1.02 * starts[0][0]  # a raw, slightly non-orthonormal network rotation is projected first
     dets = [{"R": raw, "t": starts[0][1], "s": S, "points_canon": P, "class_id": 3},
             Det(starts[1][0], starts[1][1], S, P)]
-    out, results = refine.refine_detections(dets, depth, K, return_results=True)
+    out, results = refine.refine_detections(dets, depth, K, return_results=True, max_rotation_deg=None)
     assert isinstance(out[0], dict) and isinstance(out[1], Det) and len(results) == 2
     assert out[0]["class_id"] == 3 and out[0]["refine"] is results[0]
     assert np.array_equal(dets[0]["R"], raw) and np.array_equal(dets[1].t, starts[1][1])  # inputs untouched
