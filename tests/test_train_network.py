@@ -72,6 +72,23 @@ def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
         train.load_network(train.ae_weights_path(preset("tiny")))
 
 
+def test_a_share_of_the_samples_keeps_the_clean_input_depth(data_root):
+    from csnap_lib import dataset, paths
+
+    dataset.ensure_split(SMALL, "train", progress=False)
+    codes = train.latent_codes(SMALL, "train", progress=False)
+    root = paths.split_dir(SMALL.name, "train")
+    clean = train.NetSamples(root, codes, SMALL, augment=False)
+
+    def noisy_share(p):
+        s = train.NetSamples(root, codes, SMALL.replace(net={"p_clean_depth": p}), augment=True)
+        same = [np.array_equal(s[k]["input_depth"], clean[int(s.order[k])]["input_depth"]) for k in range(len(s))]
+        return 1.0 - float(np.mean(same))
+
+    assert noisy_share(0.0) == 1.0 and noisy_share(1.0) == 0.0
+    assert 0.0 < noisy_share(0.5) < 1.0
+
+
 def test_network_optimiser_is_adam_and_its_state_fits_the_plain_one():
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
