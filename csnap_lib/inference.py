@@ -392,17 +392,16 @@ class Predictor:
             return []
         vec = read_vectors(out["params"][0], peaks)  # (K, 141)
         code, R, t, s = split_params(vec)
+        stride = self.cfg.net.output_stride
+        pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride)  # (K, 2) peak cell centres
         if self.translation == "peak":
             h, w = self.cfg.image_size
             K = geometry.intrinsics(w, h) if K is None else np.asarray(K, dtype=np.float64)
-            stride = self.cfg.net.output_stride
-            off = subcell_offsets(out["heatmap"][0, 0], peaks)  # (K, 2) rows, cols
-            uv = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride) + stride * off[:, ::-1]
+            uv = pix + stride * subcell_offsets(out["heatmap"][0, 0], peaks)[:, ::-1]  # (K, 2) sub-cell (u, v)
             rays = np.concatenate([uv, np.ones((len(peaks), 1))], axis=1) @ np.linalg.inv(K).T  # (K, 3), z = 1
             t = (rays * t[:, 2:3]).astype(t.dtype)  # the regressed depth along the peak's viewing ray
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
-        pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks])
         dets = []
         for k, (row, col, score) in enumerate(peaks):
             sk = float(max(s[k], 1e-4))

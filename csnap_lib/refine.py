@@ -237,10 +237,10 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
     to the depth while turning further from the truth. The default, 2 degrees, was chosen on the course
     validation split (5deg5cm of the refined poses of the course model: 42.0 without a cap, 43.4 / 46.3 / 43.0 /
     40.7 with 0 / 2 / 5 / 10, direct 42.2; an earlier, less trained model preferred 5: 26.2 without a cap,
-    30.3 / 31.0 / 26.8 with 3 / 5 / 10). The returned pose never explains the observed depth worse than the input does (see
-    the module docstring); without enough observed points the input pose comes back with NaN RMSEs. See
-    :class:`RefineResult`. Pass a list as ``history`` to receive one dict per pose tried (``R``, ``t``,
-    ``cost``, ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
+    30.3 / 31.0 / 26.8 with 3 / 5 / 10). The returned pose never explains the observed depth worse than the
+    input does (see the module docstring); without enough observed points the input pose comes back with NaN
+    RMSEs. See :class:`RefineResult`. Pass a list as ``history`` to receive one dict per pose tried (``R``,
+    ``t``, ``cost``, ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
     """
     P = np.asarray(points_canon, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3 or len(P) < 3 or not np.all(np.isfinite(P)):
