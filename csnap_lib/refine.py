@@ -21,6 +21,9 @@ code does not contain it, so this module is the course's own version, kept short
    the input pose is kept unless the score went down.
 6. **Stay local.** The rotation may turn at most ``max_rotation_deg`` (default 2) away from the input; ICP
    refines a pose, it cannot turn round one that faces the wrong way, and without the cap it would try.
+7. **Turn round, then refine** (:func:`yaw_search`, the course's addition, for the classes without a symmetry
+   about the up axis: camera, laptop, mug). The model turned about its up axis in 15-degree steps is scored
+   against the depth; the best turns are refined like the prediction, and the best-explaining result is kept.
 
 Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
 from a local plane fit of the canonical cloud.
@@ -47,7 +50,8 @@ class RefineResult:
     cost: then ``accepted`` is False). ``n_inliers`` counts the model points with an observed point within
     ``max_corr_dist`` at the returned pose; ``rmse_before`` / ``rmse_after`` are the point-to-plane RMSE (m)
     of those inlier pairs at the input and the returned pose. ``converged`` tells whether the updates became
-    negligible before ``iterations`` ran out.
+    negligible before ``iterations`` ran out. ``yaw_turn_deg`` is the turn about the object's up axis that
+    :func:`yaw_search` chose before the ICP (0 for :func:`refine_pose`).
     """
 
     R: np.ndarray
@@ -57,6 +61,7 @@ class RefineResult:
     rmse_after: float
     converged: bool
     accepted: bool = True
+    yaw_turn_deg: float = 0.0
 
 
 class Detection(Protocol):
@@ -222,6 +227,93 @@ def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.nd
     return _exp_so3(w * (max_angle / angle)) @ R_ref
 
 
+def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist: float,
+                     any_yaw: bool = False):
+    """The observed points of the depth image that may belong to the posed model, with their normals.
+
+    Back-projects the valid pixels of the rectangle the model's box (scaled by ``crop_margin``, grown by
+    ``max_corr_dist``; with ``any_yaw`` widened in x and z so that it holds the box turned by any angle about
+    its up axis) covers in the image, at most about 8000 of them, and keeps those inside that box.
+    Returns ``(Q (n, 3), N (n, 3), pixel step, box centre, box half extents)``, or None (fewer than 6 points).
+    """
+    # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
+    # can never be a correspondence of a model point inside it
+    centre, half = _box_of(P, s, crop_margin, pad=max_corr_dist)
+    if any_yaw:
+        r = float(np.hypot(half[0] + abs(centre[0]), half[2] + abs(centre[2])))
+        centre, half = np.array([0.0, centre[1], 0.0]), np.array([r, half[1], r])
+    v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
+    if v1 <= v0 or u1 <= u0:
+        return None
+    crop = d[v0:v1, u0:u1]
+    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # (h, w) pixel coordinates of the crop
+    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)  # (h, w, 3)
+    pad = 1  # normals need one pixel of context around the crop
+    pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
+    K_pad = K.copy()
+    K_pad[0, 2] -= pu0
+    K_pad[1, 2] -= pv0
+    nrm = estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+    keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
+    step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
+    keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
+    Q, N = pts[keep], nrm[keep]  # (n, 3) each
+    Q_in = _inside_box(Q, R, t, centre, half)
+    Q, N = Q[Q_in], N[Q_in]
+    if len(Q) < 6:
+        return None
+    return Q, N, step, centre, half
+
+
+def _pose_cost(P, Nm, s, R, t, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
+               depth=None, K=None, free_space_weight: float = 0.0, free_space_tol: float = 0.02,
+               per_point: bool = False):
+    """How badly the posed model ``R (s P) + t`` (normals ``Nm``) explains the observed points ``Qc`` (normals
+    ``Nc``): the mean truncated Huber point-to-plane residual of every observed point to its nearest model
+    point with a compatible normal. The observed set is fixed, so a pose cannot lower the cost by hiding
+    model points. With ``free_space_weight`` > 0 (needs ``depth`` and ``K``) the share of model points that
+    float in space the camera sees through (the observed depth at their pixel and at its 8 neighbours lies more
+    than ``free_space_tol`` behind them) is added, ``free_space_weight`` times the truncated residual each."""
+    from scipy.spatial import cKDTree
+
+    X = (s * P) @ R.T + t  # (P, 3)
+    NX = Nm @ R.T
+    dist, idx = cKDTree(X).query(Qc, k=min(2, len(X)), distance_upper_bound=max_corr_dist)  # (n, 2)
+    if dist.ndim == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    ok = np.isfinite(dist)
+    ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= normal_cos
+    first = np.argmax(ok, axis=1)
+    has = ok[np.arange(len(Qc)), first]
+    j = idx[np.arange(len(Qc)), first][has]
+    r = np.einsum("ij,ij->i", Nc[has], X[j] - Qc[has])
+    truncated = float(_huber(np.array(max_corr_dist), huber))
+    each = np.full(len(Qc), truncated)
+    each[has] = np.minimum(_huber(r, huber), truncated)
+    cost = float(each.mean())
+    free = 0.0
+    if free_space_weight > 0:
+        z = np.maximum(X[:, 2], 1e-6)
+        u = np.round(X[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+        v = np.round(X[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+        h, w = depth.shape
+        inside = (X[:, 2] > 1e-6) & (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
+        # the nearest surface seen at the point's pixel and its 8 neighbours (missing depth: none), so that a
+        # point on the model's silhouette, whose pixel rounds onto the background, does not count
+        seen = np.full(len(X), -np.inf)
+        closest = np.full(int(inside.sum()), np.inf)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                z_nb = depth[v[inside] + dv, u[inside] + du]
+                closest = np.minimum(closest, np.where(z_nb > 0, z_nb, np.inf))
+        seen[inside] = closest
+        floating = np.isfinite(seen) & (seen > X[:, 2] + free_space_tol)
+        free = free_space_weight * truncated * float(floating.mean())
+    if per_point:
+        return each, free
+    return cost + free
+
+
 # ------------------------------------------------------------------------------------------- the ICP
 def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
                 max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
@@ -271,30 +363,11 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
         valid &= ~ex
 
     # 1. observed points in the enlarged predicted box, with normals from the depth image
-    # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
-    # can never be a correspondence of a model point inside it
-    centre, half = _box_of(P, s, crop_margin, pad=max_corr_dist)
-    v0, v1, u0, u1 = _box_pixel_rect(R0, t0, centre, half, K, d.shape)
     unchanged = RefineResult(R0.copy(), t0.copy(), 0, float("nan"), float("nan"), False, False)
-    if v1 <= v0 or u1 <= u0:
+    observed = _observed_points(P, R0, t0, s, d, K, valid, crop_margin, max_corr_dist)
+    if observed is None:
         return unchanged
-    crop = d[v0:v1, u0:u1]
-    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # (h, w) pixel coordinates of the crop
-    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)  # (h, w, 3)
-    pad = 1  # normals need one pixel of context around the crop
-    pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
-    K_pad = K.copy()
-    K_pad[0, 2] -= pu0
-    K_pad[1, 2] -= pv0
-    nrm = estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
-    keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
-    step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
-    keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
-    Q, N = pts[keep], nrm[keep]  # (n, 3) each
-    Q_in = _inside_box(Q, R0, t0, centre, half)
-    Q, N = Q[Q_in], N[Q_in]
-    if len(Q) < 6:
-        return unchanged
+    Q, N, step, centre, half = observed
 
     from scipy.spatial import cKDTree
 
@@ -327,24 +400,11 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
         has = ok[np.arange(len(X)), first]
         return np.flatnonzero(has), idx[np.arange(len(X)), first][has]
 
-    truncated = float(_huber(np.array(max_corr_dist), huber))
     stride = max(1, len(Q) // 800)  # the cost needs a fixed sample of the observed points, not all of them
     Qc, Nc = Q[::stride], N[::stride]
 
     def cost_of(Rm, tm) -> float:
-        """How badly the posed model explains the observed crop: the mean truncated Huber point-to-plane
-        residual of every observed point to its nearest compatible model point. The observed set is fixed,
-        so a pose cannot lower the cost by hiding model points."""
-        X = (s * P) @ Rm.T + tm  # (P, 3)
-        NX = Nm @ Rm.T
-        dist, idx = cKDTree(X).query(Qc, k=min(2, len(X)), distance_upper_bound=max_corr_dist)  # (n, 2)
-        ok = np.isfinite(dist)
-        ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= normal_cos
-        first = np.argmax(ok, axis=1)
-        has = ok[np.arange(len(Qc)), first]
-        j = idx[np.arange(len(Qc)), first][has]
-        r = np.einsum("ij,ij->i", Nc[has], X[j] - Qc[has])
-        return float((np.sum(_huber(r, huber)) + (len(Qc) - len(r)) * truncated) / len(Qc))
+        return _pose_cost(P, Nm, s, Rm, tm, Qc, Nc, max_corr_dist, huber, normal_cos)
 
     def stats(Rm, tm):
         """Inlier count and point-to-plane RMSE of the visible model points' pairs within max_corr_dist."""
@@ -410,6 +470,89 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
     return RefineResult(Rb.copy(), tb.copy(), n_in, rmse0, rmse, converged, bool(accepted))
 
 
+# ------------------------------------------------------------------------------------------ yaw search
+YAW_SEARCH_CLASS_IDS = (3, 5, 6)  # camera, laptop, mug: no symmetry about the up axis
+
+
+def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 3,
+               margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
+               **kwargs) -> RefineResult:
+    """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 09).
+
+    ICP is local: it cannot turn round a camera, laptop or mug that the network placed facing the wrong way
+    (the course network learns the up axis of every class long before the yaw of the asymmetric ones). This
+    step, the course's addition to CenterSnap-R, first refines the pose as predicted, then scores the model
+    turned about its canonical y axis by ``360 / n_hypotheses`` degree steps against the depth around it
+    (:func:`_pose_cost` on a set of observed points that covers every turn, plus ``free_space_weight`` times
+    the share of model points that float in front of the observed surface), refines the ``candidates``
+    best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
+    one only when its score is below ``margin`` times the unturned one's. ``kwargs`` go to :func:`refine_pose`
+    (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
+    turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
+    Measured on the course validation split (200 scenes, course model; direct 5deg5cm 42.2, 10deg10cm 52.5):
+    plain :func:`refine_pose` 46.3 and 53.2, with this search 47.2 and 56.5 (10deg10cm per class: camera
+    0.3 -> 5.6, laptop 16.2 -> 25.5, mug 5.7 -> 11.0); without the free-space term 47.5 and 56.1. The margin,
+    0.9, costs nothing there (0.97: 47.2 and 56.5; 0.93: 47.2 and 56.7; 0.9: 47.2 and 56.8) and keeps the true pose
+    of a mug, whose turns by 15 degrees explain a small image almost equally well, from being turned away.
+    """
+    if int(n_hypotheses) < 1 or int(candidates) < 0:
+        raise ValueError(f"yaw_search: n_hypotheses must be >= 1 and candidates >= 0, got {n_hypotheses}, "
+                         f"{candidates}")
+    if not (np.isfinite(margin) and margin > 0) or not (np.isfinite(free_space_weight) and free_space_weight >= 0):
+        raise ValueError(f"yaw_search: margin must be > 0 and free_space_weight >= 0, got {margin}, "
+                         f"{free_space_weight}")
+    base = refine_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
+    if int(n_hypotheses) == 1 or int(candidates) == 0:
+        return base
+    P = np.asarray(points_canon, dtype=np.float64)
+    d, Kc = _check_depth_k(depth, K, "yaw_search")
+    valid = d > 0
+    if exclude_mask is not None:
+        valid &= ~np.asarray(exclude_mask, dtype=bool)
+    max_corr_dist = float(kwargs.get("max_corr_dist", 0.02))
+    huber = float(kwargs.get("huber", 0.005))
+    observed = _observed_points(P, base.R, base.t, float(s), d, Kc, valid, float(kwargs.get("crop_margin", 1.2)),
+                                max_corr_dist, any_yaw=True)
+    if observed is None or len(observed[0]) < 20:
+        return base
+    Q, N = observed[:2]
+    stride = max(1, len(Q) // 800)
+    Qc, Nc = Q[::stride], N[::stride]
+    Nm, _ = _cloud_normals(P)
+
+    def terms(Rm, tm):
+        return _pose_cost(P, Nm, float(s), Rm, tm, Qc, Nc, max_corr_dist, huber, depth=d, K=Kc,
+                          free_space_weight=free_space_weight, per_point=True)
+
+    angles = 2.0 * np.pi * np.arange(int(n_hypotheses)) / int(n_hypotheses)
+    turned = [base.R @ geometry.rot_y(a) for a in angles]
+    t_in = np.asarray(t, dtype=np.float64).reshape(3)  # the turns start from the predicted centre: the base
+    coarse = [terms(Rm, t_in) for Rm in turned]  # ICP may have shifted it to fit the wrong orientation
+    # only the observed points that some turn explains tell the turns apart (the table and the neighbours
+    # inside the widened box are unexplained by all of them and would only dilute the comparison)
+    truncated = float(_huber(np.array(max_corr_dist), huber))
+    informative = np.any(np.stack([each for each, _ in coarse]) < truncated, axis=0)
+    if informative.sum() < 20:
+        return base
+
+    def score(each_free) -> float:
+        each, free = each_free
+        return float(each[informative].mean()) + free
+
+    picks = [int(k) for k in np.argsort([score(c) for c in coarse], kind="stable") if k != 0][:int(candidates)]
+    best_score, best = score(terms(base.R, base.t)), base
+    unturned = best_score
+    for k in picks:
+        res = refine_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, **kwargs)
+        sc = score(terms(res.R, res.t))
+        if sc < best_score:
+            best_score, best = sc, dataclasses.replace(res, rmse_before=base.rmse_before, accepted=True,
+                                                       yaw_turn_deg=float(np.degrees(angles[k])))
+    if best is not base and best_score < margin * unturned:
+        return best
+    return base
+
+
 # ------------------------------------------------------------------------------------- many objects
 def _get(det: Any, key: str):
     if isinstance(det, Mapping):
@@ -440,7 +583,8 @@ def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult):
 
 
 def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = True,
-                      return_results: bool = False, **kwargs):
+                      return_results: bool = False, yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
+                      **kwargs):
     """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 09).
 
     Each detection is a dict or an object with ``R``, ``t``, ``s`` and ``points_canon``; a dict copy also
@@ -449,6 +593,8 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
     ``geometry.svd_plus``. With ``exclude_others`` the pixels whose 3D point lies inside another
     detection's predicted box but outside this one's are ignored, so that a neighbour's surface inside
     the enlarged crop does not pull the pose; points inside both boxes are kept (they may well be ours).
+    A detection whose ``class_id`` is in ``yaw_search_classes`` (default camera, laptop, mug) is refined with
+    :func:`yaw_search`, any other with :func:`refine_pose`; pass ``yaw_search_classes=()`` for plain ICP.
     ``kwargs`` go to :func:`refine_pose`. With ``return_results`` returns ``(copies, results)``.
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
@@ -481,7 +627,9 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
                     others |= m
             others &= ~inside[i]
             mask = others if mask is None else (mask | others)
-        res = refine_pose(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
+        cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
+        fit = yaw_search if cid is not None and int(cid) in set(yaw_search_classes) else refine_pose
+        res = fit(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
         results.append(res)
         out.append(_with_pose(det, res.R, res.t, res))
     return (out, results) if return_results else out

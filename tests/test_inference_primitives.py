@@ -131,7 +131,9 @@ def test_subcell_offsets_recover_a_fractional_centre():
     assert np.allclose(found, sorted(truth), atol=0.08)  # vs. 0.5 cell from the cell alone
     # on the border an axis stays at the cell; a two-cell plateau puts the top half-way between them;
     # a flat neighbourhood (no maximum) stays at the cell
-    flat = np.zeros((5, 5)); flat[0, 2] = 1.0; flat[3, 3] = flat[3, 4] = 0.8
+    flat = np.zeros((5, 5))
+    flat[0, 2] = 1.0
+    flat[3, 3] = flat[3, 4] = 0.8
     assert np.allclose(inference.subcell_offsets(flat, [(0, 2, 1.0)]), [[0.0, 0.0]])
     assert np.allclose(inference.subcell_offsets(flat, [(3, 3, 0.8)]), [[0.0, 0.5]])
     assert np.allclose(inference.subcell_offsets(np.ones((5, 5)), [(2, 2, 1.0)]), [[0.0, 0.0]])

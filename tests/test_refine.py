@@ -36,7 +36,8 @@ def pixel_rays() -> np.ndarray:
 
 
 def raycast(T_cw, boxes, table=True) -> np.ndarray:
-    """Exact depth (H, W) float32 of boxes [(R, t)] (extents S * EXTENTS) and the table plane y = 0."""
+    """Exact depth (H, W) float32 of boxes [(R, t)] (extents S * EXTENTS) or [(R, t, half extents)] and the
+    table plane y = 0."""
     rays = pixel_rays()  # (HW, 3), z = 1 so the ray parameter is the depth
     depth = np.full(len(rays), np.inf)
     if table:
@@ -44,8 +45,9 @@ def raycast(T_cw, boxes, table=True) -> np.ndarray:
         den = rays @ n
         lam = (n @ p) / np.where(np.abs(den) < 1e-12, 1e-12, den)
         depth = np.where(lam > 0, lam, np.inf)
-    half = S * EXTENTS / 2
-    for R, t in boxes:  # slab test in the box frame
+    for box in boxes:  # slab test in the box frame
+        R, t = box[:2]
+        half = box[2] if len(box) > 2 else S * EXTENTS / 2
         o, dirs = -R.T @ t, rays @ R
         with np.errstate(divide="ignore", invalid="ignore"):
             t1, t2 = (-half - o) / dirs, (half - o) / dirs
@@ -254,7 +256,9 @@ def test_refine_detections_two_boxes():
     raw = 1.02 * starts[0][0]  # a raw, slightly non-orthonormal network rotation is projected first
     dets = [{"R": raw, "t": starts[0][1], "s": S, "points_canon": P, "class_id": 3},
             Det(starts[1][0], starts[1][1], S, P)]
-    out, results = refine.refine_detections(dets, depth, K, return_results=True, max_rotation_deg=None)
+    # plain ICP: a box turned half round is the same box, which a yaw search may pick
+    out, results = refine.refine_detections(dets, depth, K, return_results=True, max_rotation_deg=None,
+                                            yaw_search_classes=())
     assert isinstance(out[0], dict) and isinstance(out[1], Det) and len(results) == 2
     assert out[0]["class_id"] == 3 and out[0]["refine"] is results[0]
     assert np.array_equal(dets[0]["R"], raw) and np.array_equal(dets[1].t, starts[1][1])  # inputs untouched
@@ -262,3 +266,56 @@ def test_refine_detections_two_boxes():
     for (Ro, to), (R, t) in zip([(out[0]["R"], out[0]["t"]), (out[1].R, out[1].t)], truth, strict=True):
         rot, trans = errors(Ro, to, R, t)
         assert rot < 1.0 and trans < 3.0, (rot, trans)
+
+
+# -------------------------------------------------------------------------------------------- yaw search
+# a "camera": the box with a lens (a smaller box) on its +z face; the canonical origin is the body's centre
+LENS_HALF = S * np.array([0.12, 0.12, 0.08])
+LENS_CENTRE = np.array([0.0, 0.0, EXTENTS[2] / 2 + 0.08])  # canonical units (x S in metres)
+
+
+def camera_cloud(n, rng) -> np.ndarray:
+    body = box_surface(n, rng)
+    lens = rng.uniform(-LENS_HALF / S, LENS_HALF / S, size=(n // 4, 3))
+    face = rng.choice([0, 1], size=len(lens))  # the lens's four sides and its front face
+    side = rng.choice([-1.0, 1.0], size=len(lens))
+    lens[np.arange(len(lens)), face] = side * (LENS_HALF / S)[face]
+    front = rng.random(len(lens)) < 0.3
+    lens[front, 2] = (LENS_HALF / S)[2]
+    return np.concatenate([body, lens + LENS_CENTRE])
+
+
+def camera_scene(yaw):
+    T_cw = camera()
+    R, t = box_on_table(T_cw, [0.0, 0.0, 0.0], yaw)
+    depth = raycast(T_cw, [(R, t), (R, t + R @ (S * LENS_CENTRE), LENS_HALF)])
+    return R, t, depth
+
+
+@pytest.mark.parametrize("turn_deg", [180.0, 90.0, -90.0])
+def test_yaw_search_turns_an_asymmetric_object_round(turn_deg):
+    # the lens faces the viewer (azimuth 20 deg); the start faces it away by turn_deg about the up axis
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(3))
+    R0 = R @ G.rot_y(np.radians(turn_deg))
+    plain = refine.refine_pose(P, R0, t, S, depth, K)
+    assert errors(plain.R, plain.t, R, t)[0] > 80.0  # ICP alone cannot turn it round
+    res = refine.yaw_search(P, R0, t, S, depth, K)
+    rot, trans = errors(res.R, res.t, R, t)
+    assert rot < 3.0 and trans < 5.0, (rot, trans, res.yaw_turn_deg)
+    assert res.accepted and abs(abs(res.yaw_turn_deg - 360.0 * (res.yaw_turn_deg > 180)) - abs(turn_deg)) < 1e-6
+
+
+def test_yaw_search_keeps_a_right_pose_and_refine_detections_uses_it_by_class():
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(4))
+    rng = np.random.default_rng(5)
+    R0, t0 = perturb(R, t, rng, deg=1.5, cm=0.8)
+    res = refine.yaw_search(P, R0, t0, S, depth, K)
+    assert res.yaw_turn_deg == 0.0 and errors(res.R, res.t, R, t)[0] < 3.0
+    flipped = R @ G.rot_y(np.pi)
+    dets = [Det(flipped, t, S, P, class_id=3), Det(flipped, t, S, P, class_id=1)]
+    for det, turned in zip(refine.refine_detections(dets, depth, K, exclude_others=False), (True, False), strict=True):
+        assert (errors(det.R, det.t, R, t)[0] < 3.0) == turned  # camera (3) searched, bottle (1) not
+    with pytest.raises(ValueError, match="n_hypotheses"):
+        refine.yaw_search(P, R0, t0, S, depth, K, n_hypotheses=0)
