@@ -490,10 +490,11 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
     turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
     Measured on the course validation split (200 scenes, course model; direct 5deg5cm 42.2, 10deg10cm 52.5):
-    plain :func:`refine_pose` 46.3 and 53.2, with this search 47.2 and 56.5 (10deg10cm per class: camera
-    0.3 -> 5.6, laptop 16.2 -> 25.5, mug 5.7 -> 11.0); without the free-space term 47.5 and 56.1. The margin,
-    0.9, costs nothing there (0.97: 47.2 and 56.5; 0.93: 47.2 and 56.7; 0.9: 47.2 and 56.8) and keeps the true pose
-    of a mug, whose turns by 15 degrees explain a small image almost equally well, from being turned away.
+    plain :func:`refine_pose` 46.3 and 53.2, with this search 47.5 and 56.8 (10deg10cm per class: camera
+    0.3 -> 5.8, laptop 16.2 -> 26.4, mug 5.7 -> 11.5). In an earlier version (turns about the refined pose)
+    the free-space term and the margin changed little (no free-space term: 47.5 and 56.1; margin 0.97 / 0.93 /
+    0.9: 56.5 / 56.7 / 56.8 on 10deg10cm); the margin 0.9 keeps the true pose of a mug, whose 15-degree turns
+    explain a small image almost equally well, from being turned away.
     """
     if int(n_hypotheses) < 1 or int(candidates) < 0:
         raise ValueError(f"yaw_search: n_hypotheses must be >= 1 and candidates >= 0, got {n_hypotheses}, "
@@ -525,9 +526,12 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
                           free_space_weight=free_space_weight, per_point=True)
 
     angles = 2.0 * np.pi * np.arange(int(n_hypotheses)) / int(n_hypotheses)
-    turned = [base.R @ geometry.rot_y(a) for a in angles]
-    t_in = np.asarray(t, dtype=np.float64).reshape(3)  # the turns start from the predicted centre: the base
-    coarse = [terms(Rm, t_in) for Rm in turned]  # ICP may have shifted it to fit the wrong orientation
+    # the turns start from the predicted pose, not the refined one: the ICP may have shifted and tilted that to
+    # fit the wrong orientation
+    R_in = geometry.svd_plus(np.asarray(R, dtype=np.float64))
+    t_in = np.asarray(t, dtype=np.float64).reshape(3)
+    turned = [R_in @ geometry.rot_y(a) for a in angles]
+    coarse = [terms(Rm, t_in) for Rm in turned]
     # only the observed points that some turn explains tell the turns apart (the table and the neighbours
     # inside the widened box are unexplained by all of them and would only dilute the comparison)
     truncated = float(_huber(np.array(max_corr_dist), huber))
