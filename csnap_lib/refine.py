@@ -188,17 +188,35 @@ def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, 
     return out
 
 
+_NORMALS_CACHE: dict = {}  # the last few clouds' normals: yaw_search refines one cloud from several starts
+
+
 def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
     """Unoriented unit normals (P, 3) of a point cloud (the least-variance direction of each point's k-NN)
-    and the cloud's noise level: the median RMS distance of a neighbourhood from its best-fit plane."""
+    and the cloud's noise level: the median RMS distance of a neighbourhood from its best-fit plane.
+
+    The result (read-only) is remembered for the last 8 clouds, keyed by their bytes (about 25 ms per 1024-point
+    cloud on 2 cores, several times per object in :func:`yaw_search`)."""
+    import hashlib
+
     from scipy.spatial import cKDTree
 
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    key = (points.shape, int(k), hashlib.blake2b(points.tobytes(), digest_size=16).digest())
+    if key in _NORMALS_CACHE:
+        return _NORMALS_CACHE[key]
     k = min(k, len(points))
     _, idx = cKDTree(points).query(points, k=k)  # (P, k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)  # (P, k, 3)
     cov = np.einsum("pki,pkj->pij", nb, nb) / k  # (P, 3, 3)
     vals, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
-    return vecs[:, :, 0], float(np.median(np.sqrt(np.maximum(vals[:, 0], 0.0))))
+    normals = np.ascontiguousarray(vecs[:, :, 0])
+    normals.setflags(write=False)
+    result = (normals, float(np.median(np.sqrt(np.maximum(vals[:, 0], 0.0)))))
+    if len(_NORMALS_CACHE) >= 8:
+        _NORMALS_CACHE.pop(next(iter(_NORMALS_CACHE)))
+    _NORMALS_CACHE[key] = result
+    return result
 
 
 def _huber(r: np.ndarray, delta: float) -> np.ndarray:
@@ -471,7 +489,9 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
 
 
 # ------------------------------------------------------------------------------------------ yaw search
-YAW_SEARCH_CLASS_IDS = (3, 5, 6)  # camera, laptop, mug: no symmetry about the up axis
+# the classes without a symmetry about the up axis: camera, laptop, mug
+YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
+                             if c not in geometry.SYMMETRIC_CLASS_IDS)
 
 
 def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 3,
@@ -621,6 +641,7 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
             inside.append((_inside_box(cloud, R, t, centre, half) & has_depth).reshape(d.shape))
 
     user_mask = kwargs.pop("exclude_mask", None)
+    searched = {int(c) for c in yaw_search_classes}
     out, results = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = None if user_mask is None else np.asarray(user_mask, dtype=bool).copy()
@@ -632,7 +653,7 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
             others &= ~inside[i]
             mask = others if mask is None else (mask | others)
         cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
-        fit = yaw_search if cid is not None and int(cid) in set(yaw_search_classes) else refine_pose
+        fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
         res = fit(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
         results.append(res)
         out.append(_with_pose(det, res.R, res.t, res))
