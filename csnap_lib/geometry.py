@@ -300,6 +300,33 @@ def rotation_error_deg(R1, R2, symmetric: bool = False) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def up_and_yaw_error_deg(R_pred, R_true) -> tuple[float, float]:
+    """A rotation error split in two: the tilt of the up axis and the turn about it, in degrees (notebook 08).
+
+    ``up``: the angle between the two y (up) axes, as ``rotation_error_deg(..., symmetric=True)``. ``yaw``:
+    after tilting ``R_pred``'s y axis onto ``R_true``'s by the smallest rotation, what is left is a turn about
+    the object's own y axis; its signed angle in (-180, 180]. A pose that stands right but faces the wrong
+    way has ``up ~ 0`` and a large ``|yaw|``; for a pure turn ``R_pred = R_true @ rot_y(a)``, ``yaw = a``.
+    """
+    R_pred = _as_array(R_pred, "R_pred", (3, 3))
+    R_true = _as_array(R_true, "R_true", (3, 3))
+    if R_pred.ndim != 2 or R_true.ndim != 2:
+        raise ValueError("up_and_yaw_error_deg: expects one 3x3 rotation each")
+    y_p, y_t = R_pred[:, 1] / np.linalg.norm(R_pred[:, 1]), R_true[:, 1] / np.linalg.norm(R_true[:, 1])
+    up = float(np.degrees(np.arccos(np.clip(y_p @ y_t, -1.0, 1.0))))
+    axis = np.cross(y_p, y_t)
+    s, c = np.linalg.norm(axis), float(y_p @ y_t)
+    if s < 1e-12:  # parallel (nothing to tilt) or opposite (any half turn about a perpendicular axis will do)
+        A = np.eye(3) if c > 0 else 2.0 * np.outer(R_pred[:, 0], R_pred[:, 0]) - np.eye(3)
+    else:
+        k = axis / s
+        Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        A = np.eye(3) + s * Kx + (1.0 - c) * Kx @ Kx  # Rodrigues: turns y_p onto y_t
+    M = R_true.T @ A @ R_pred  # a rotation about y
+    yaw = float(np.degrees(np.arctan2(M[0, 2], M[0, 0])))
+    return up, 180.0 if yaw <= -180.0 else yaw
+
+
 def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
     """NOCS symmetry rule: bottle, bowl, can always; a mug when its handle is not visible."""
     return int(class_id) in SYMMETRIC_CLASS_IDS or (int(class_id) == MUG_CLASS_ID and not handle_visible)

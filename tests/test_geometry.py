@@ -113,3 +113,24 @@ def test_look_at_opencv_axes():
 def test_box_corners():
     c = g.box_corners([0.1, 0.2, 0.3])
     assert c.shape == (8, 3) and np.allclose(c.max(0), [0.05, 0.1, 0.15]) and np.allclose(c.min(0), -c.max(0))
+
+
+def test_up_and_yaw_error_splits_a_rotation_error():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        R = g.random_rotation(rng)
+        a = rng.uniform(-179, 179)
+        up, yaw = g.up_and_yaw_error_deg(R @ g.rot_y(np.radians(a)), R)
+        assert up == pytest.approx(0.0, abs=1e-5) and yaw == pytest.approx(a, abs=1e-5)
+        # a tilt on top: the up error is the symmetric rotation error, and the parts bound the whole
+        P = g.rot_x(np.radians(rng.uniform(-20, 20))) @ R @ g.rot_y(np.radians(a))
+        up, yaw = g.up_and_yaw_error_deg(P, R)
+        assert up == pytest.approx(g.rotation_error_deg(P, R, symmetric=True), abs=1e-6)
+        assert g.rotation_error_deg(P, R) <= up + abs(yaw) + 1e-6
+        assert abs(yaw) == pytest.approx(g.rotation_error_deg(P, R), abs=up + 1e-6)
+    R = g.random_rotation(rng)
+    assert g.up_and_yaw_error_deg(R, R) == pytest.approx((0.0, 0.0), abs=1e-6)
+    up, yaw = g.up_and_yaw_error_deg(R @ g.rot_x(np.pi), R)  # upside down
+    assert up == pytest.approx(180.0) and -180.0 < yaw <= 180.0
+    with pytest.raises(ValueError):
+        g.up_and_yaw_error_deg(np.eye(3)[None], np.eye(3))
