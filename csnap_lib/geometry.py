@@ -327,6 +327,29 @@ def up_and_yaw_error_deg(R_pred, R_true) -> tuple[float, float]:
     return up, 180.0 if yaw <= -180.0 else yaw
 
 
+def facing_angle_deg(R, t) -> float:
+    """Which way an upright object faces as seen from the camera, in degrees (notebook 08).
+
+    The angle, about the object's own up (y) axis, from the direction towards the camera to the object's
+    front (its canonical +z: a camera's lens, a laptop's open side), in (-180, 180]: 0 when the front faces
+    the camera, +-180 when it faces away. ``R`` is the object's rotation in the camera frame, ``t`` its
+    position (the camera sits at the origin). The same appearance gives the same angle wherever the object
+    stands in the image, which makes it the natural thing to compare between prediction and truth.
+    """
+    R = _as_array(R, "R", (3, 3))
+    t = _as_array(t, "t", (3,))
+    if R.ndim != 2 or t.ndim != 1 or not np.linalg.norm(t) > 0:
+        raise ValueError("facing_angle_deg: expects one 3x3 rotation and a non-zero position (3,)")
+    y = R[:, 1] / np.linalg.norm(R[:, 1])
+    v = -t / np.linalg.norm(t)  # towards the camera
+    v, z = v - (v @ y) * y, R[:, 2] - (R[:, 2] @ y) * y  # both within the object's horizontal plane
+    if np.linalg.norm(v) < 1e-9 or np.linalg.norm(z) < 1e-9:
+        raise ValueError("facing_angle_deg: the camera looks along the object's up axis (or +z is vertical)")
+    v, z = v / np.linalg.norm(v), z / np.linalg.norm(z)
+    a = float(np.degrees(np.arctan2(np.cross(v, z) @ y, v @ z)))
+    return 180.0 if a <= -180.0 else a
+
+
 def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
     """NOCS symmetry rule: bottle, bowl, can always; a mug when its handle is not visible."""
     return int(class_id) in SYMMETRIC_CLASS_IDS or (int(class_id) == MUG_CLASS_ID and not handle_visible)

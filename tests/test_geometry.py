@@ -134,3 +134,26 @@ def test_up_and_yaw_error_splits_a_rotation_error():
     assert up == pytest.approx(180.0) and -180.0 < yaw <= 180.0
     with pytest.raises(ValueError):
         g.up_and_yaw_error_deg(np.eye(3)[None], np.eye(3))
+
+
+def test_facing_angle_follows_the_turn_and_ignores_where_the_object_stands():
+    # an upright object 1 m in front of a camera looking horizontally (camera y down, so world up = -y)
+    up = g.rot_x(np.pi)  # object y -> camera -y, object z -> camera -z (front towards the camera)
+    t = np.array([0.0, 0.0, 1.0])
+    assert g.facing_angle_deg(up, t) == pytest.approx(0.0, abs=1e-9)
+    for a in (30.0, -75.0, 120.0, 180.0):
+        assert abs(g.facing_angle_deg(up @ g.rot_y(np.radians(a)), t)) == pytest.approx(abs(a), abs=1e-9)
+    # turning the object and its position together about the camera's vertical axis keeps the angle
+    R = up @ g.rot_y(np.radians(40.0))
+    spin = g.rot_y(np.radians(25.0))
+    assert g.facing_angle_deg(spin @ R, spin @ t) == pytest.approx(g.facing_angle_deg(R, t), abs=1e-9)
+    # off-centre too, a turn by a changes the angle by a, with the sign of up_and_yaw_error_deg
+    t2 = np.array([0.2, 0.1, 1.0])
+    for a in (30.0, -75.0, 120.0):
+        P = R @ g.rot_y(np.radians(a))
+        assert g.facing_angle_deg(P, t2) - g.facing_angle_deg(R, t2) == pytest.approx(a, abs=1e-9)
+        assert g.up_and_yaw_error_deg(P, R)[1] == pytest.approx(a, abs=1e-9)
+    with pytest.raises(ValueError):
+        g.facing_angle_deg(up, np.zeros(3))
+    with pytest.raises(ValueError):
+        g.facing_angle_deg(np.eye(3), np.array([0.0, 1.0, 0.0]))  # looking along the up axis
