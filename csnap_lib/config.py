@@ -90,6 +90,8 @@ class NetConfig:
     num_workers: int = 0  # data in the training process: on 2 cores, loader workers slow torch down (OpenMP)
     heatmap_sigma_scale: float = 0.25  # sigma (px) = this x projected object diameter (px)
     mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value
+    balance_objects: bool = True  # the 141-D loss weighs every object the same (cells weighted 1/count), not
+    # every cell: a laptop owns ~180 cells of the course grid, a mug ~20 (targets.build_targets, "weight")
     peak_threshold: float = 0.3  # inference: heatmap peaks above this value
     lambda_heat: float = 100.0  # paper weights (Sec. III-D)
     lambda_o3d: float = 1.0

@@ -110,7 +110,9 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
 # turn of about 2 degrees), 1 cm, 1 cm): the Huber loss with delta = 1 on
 # (prediction - target) / unit, averaged over the masked cells and the group's channels, so each of the four
 # groups contributes on its own scale, whatever its number of channels. An error of one unit is where the loss
-# turns from quadratic to linear.
+# turns from quadratic to linear. With NetConfig.balance_objects (the default) the mean over the masked cells is
+# weighted by targets.build_targets' "weight" (1 / the number of cells the owner holds), so every object counts
+# the same: a laptop owns ~180 cells of the course grid, a mug ~20.
 #
 # Paper vs. code: the official training (panoptic_trainer.py, abs_pose_outputs.py) uses masked L1 summed over
 # channels on x100-scaled targets with weights 0.1 (latent) and 0.1 (pose), heatmap MSE x 100, Smooth-L1 on two
@@ -149,12 +151,13 @@ def heatmap_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def masked_huber_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, unit=1.0,
-                      delta: float = 1.0) -> torch.Tensor:
+                      delta: float = 1.0, weight: torch.Tensor | None = None) -> torch.Tensor:
     """Huber of ``(pred - target) / unit`` averaged over the masked cells and all channels (notebook 06).
 
     ``pred``, ``target`` ``(B, C, h, w)``; ``mask`` ``(B, 1, h, w)`` (bool, or float > 0.5 counts); ``unit`` a
     number or a ``(C,)`` tensor. Unmasked cells contribute nothing, whatever their values; with no masked cell
-    the loss is 0 (still connected to the graph).
+    the loss is 0 (still connected to the graph). ``weight`` ``(B, 1, h, w)``: a weighted mean over the masked
+    cells instead (the object balance of ``targets.build_targets``: every object counts the same).
     """
     _check_map(pred, "pred")
     if target.shape != pred.shape:
@@ -167,8 +170,16 @@ def masked_huber_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tens
     if unit.ndim == 1:
         unit = unit.view(1, -1, 1, 1)  # (1, C, 1, 1)
     err = torch.where(m, (pred - target) / unit, torch.zeros((), dtype=pred.dtype, device=pred.device))
-    n = m.sum() * pred.shape[1]
-    return huber(err, delta).sum() / n.clamp(min=1)
+    if weight is None:
+        n = m.sum() * pred.shape[1]
+        return huber(err, delta).sum() / n.clamp(min=1)
+    if weight.shape != mask.shape:
+        raise ValueError(f"masked_huber_loss: weight must have the mask's shape {tuple(mask.shape)}, "
+                         f"got {tuple(weight.shape)}")
+    w = torch.where(m, weight.to(pred.dtype), torch.zeros((), dtype=pred.dtype, device=pred.device))
+    if bool((w < 0).any()):
+        raise ValueError("masked_huber_loss: weights must not be negative")
+    return (huber(err, delta) * w).sum() / (w.sum() * pred.shape[1]).clamp(min=1e-12)
 
 
 def o3d_units(cfg=None, latent_unit=None) -> dict:
@@ -191,16 +202,18 @@ def o3d_units(cfg=None, latent_unit=None) -> dict:
 
 
 def o3d_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cfg=None,
-             latent_unit=None) -> tuple[torch.Tensor, dict]:
+             latent_unit=None, weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """``L_O3d``: the sum over the four channel groups of their masked Huber loss in their unit (notebook 06).
 
-    Returns ``(loss, {group: loss})``. ``latent_unit``: see :func:`o3d_units`.
+    Returns ``(loss, {group: loss})``. ``latent_unit``: see :func:`o3d_units`; ``weight``: see
+    :func:`masked_huber_loss`.
     """
     from csnap_lib.targets import PARAM_DIM, PARAM_GROUPS
 
     _check_map(pred, "pred params", PARAM_DIM)
     units = o3d_units(cfg, latent_unit)
-    parts = {g: masked_huber_loss(pred[:, PARAM_GROUPS[g]], target[:, PARAM_GROUPS[g]], mask, units[g])
+    parts = {g: masked_huber_loss(pred[:, PARAM_GROUPS[g]], target[:, PARAM_GROUPS[g]], mask, units[g],
+                                  weight=weight)
              for g in O3D_GROUPS}
     return sum(parts.values()), parts
 
@@ -245,7 +258,11 @@ def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tenso
                 raise ValueError("centersnap_loss: targets hold no 'latent_unit' (NetConfig.latent_unit = 0 means "
                                  "automatic); keep the 'latent_unit' of targets.build_targets in the batch")
             unit = float(torch.as_tensor(targets["latent_unit"]).float().mean())
-        l_o3d, groups = o3d_loss(outputs["params"], targets["params"], targets["mask"], net, unit)
+        weight = targets.get("weight") if net.balance_objects else None
+        if net.balance_objects and weight is None:
+            raise ValueError("centersnap_loss: NetConfig.balance_objects needs the 'weight' map of "
+                             "targets.build_targets in the batch")
+        l_o3d, groups = o3d_loss(outputs["params"], targets["params"], targets["mask"], net, unit, weight)
         terms.append(net.lambda_o3d * l_o3d)
         parts["o3d"] = l_o3d
         parts.update(groups)

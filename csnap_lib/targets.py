@@ -11,6 +11,8 @@ key           shape, dtype             meaning
 ``params``    (141, H/8, W/8) float32  the 141-D vector of the object that owns each cell (0 outside ``mask``)
 ``mask``      (H/8, W/8) bool          the loss mask: ``heatmap > mask_threshold``
 ``owner``     (H/8, W/8) int64         index of the owning object inside ``mask``, -1 elsewhere
+``weight``    (H/8, W/8) float32       object balance: 1 / (number of cells its owner holds) inside ``mask``, 0
+                                       elsewhere, so that every object weighs the same in the 141-D loss
 ``semantic``  (H/8, W/8) int64         class id per cell: segmentation, with each centre region set to its class
 ``depth``     (H/8, W/8) float32       clean depth (m): mean of the valid pixels of the 8x8 block, 0 = none valid
 ``centres``   (N, 2) float64           ``(u, v)`` pixel of each object's heatmap centre
@@ -348,8 +350,15 @@ def build_targets(scene: dict, codes: Codes, cfg=None, **settings) -> dict:
     semantic = block_mode_labels(cls_of_label[inst], NUM_CLASSES, stride)
     semantic[mask] = cls[owner[mask]]
 
+    # object balance: a laptop owns ~180 cells of the course grid, a mug ~20; 1/count gives each object the
+    # same total weight in the loss of the 141 channels (losses.masked_huber_loss, NetConfig.balance_objects)
+    weight = np.zeros(mask.shape, dtype=np.float32)
+    if np.any(mask):
+        counts = np.bincount(owner[mask], minlength=len(cls))
+        weight[mask] = 1.0 / counts[owner[mask]]
+
     out.update(params=params, semantic=semantic, depth=block_mean_depth(scene["depth"], stride),
-               latent_unit=latent_unit(codes, net))
+               latent_unit=latent_unit(codes, net), weight=weight)
     return out
 
 
@@ -447,7 +456,8 @@ def stack_targets(targets: list[dict], device=None) -> dict:
     """Batch a list of :func:`build_targets` dicts into torch tensors for the loss (notebook 06).
 
     Returns ``heatmap (B, 1, h, w)``, ``params (B, 141, h, w)``, ``mask (B, 1, h, w)`` bool,
-    ``depth (B, 1, h, w)``, ``semantic (B, h, w)`` int64 and, when the dicts hold it, ``latent_unit (B,)``.
+    ``depth (B, 1, h, w)``, ``semantic (B, h, w)`` int64 and, when the dicts hold them, ``weight (B, 1, h, w)``
+    and ``latent_unit (B,)``.
     """
     import torch
 
@@ -464,6 +474,8 @@ def stack_targets(targets: list[dict], device=None) -> dict:
         "depth": stack("depth", torch.float32).unsqueeze(1),  # (B, 1, h, w)
         "semantic": stack("semantic", torch.int64),  # (B, h, w)
     }
+    if all("weight" in t for t in targets):
+        out["weight"] = stack("weight", torch.float32).unsqueeze(1)  # (B, 1, h, w)
     if all("latent_unit" in t for t in targets):
         out["latent_unit"] = torch.tensor([float(t["latent_unit"]) for t in targets], device=device)  # (B,)
     return out

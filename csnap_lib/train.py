@@ -409,7 +409,8 @@ class NetSamples:
         return {"rgb": np.ascontiguousarray(rgb.transpose(2, 0, 1)),  # (3, H, W) uint8
                 "input_depth": depth[None].astype(np.float32),  # (1, H, W) m, noisy when augmenting
                 "heatmap": tg["heatmap"], "params": tg["params"], "mask": tg["mask"],
-                "semantic": tg["semantic"], "depth": tg["depth"], "latent_unit": tg["latent_unit"], "index": index}
+                "semantic": tg["semantic"], "depth": tg["depth"], "weight": tg["weight"],
+                "latent_unit": tg["latent_unit"], "index": index}
 
 
 def collate_net(items: list) -> dict:

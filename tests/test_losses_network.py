@@ -114,3 +114,41 @@ def test_shape_errors_raise(batch):
         losses.masked_huber_loss(batch["params"], batch["params"], batch["mask"][:, :, :-1])
     with pytest.raises(ValueError, match="differ"):
         losses.heatmap_loss(batch["heatmap"], batch["heatmap"][..., :-1])
+
+
+def test_object_balance_gives_every_object_the_same_weight():
+    # two objects, one owning 1 cell and one owning 4: unweighted, the big one's error counts 4x; balanced,
+    # both count the same
+    mask = torch.zeros(1, 1, 3, 4, dtype=torch.bool)
+    mask[0, 0, 0, 0] = True
+    mask[0, 0, 1:3, 2:4] = True
+    weight = torch.zeros(1, 1, 3, 4)
+    weight[0, 0, 0, 0] = 1.0
+    weight[0, 0, 1:3, 2:4] = 0.25
+    target = torch.zeros(1, 1, 3, 4)
+    pred = torch.zeros(1, 1, 3, 4)
+    pred[0, 0, 0, 0] = 3.0  # the small object is 3 units off (Huber 2.5), the big one exact
+    plain = losses.masked_huber_loss(pred, target, mask)
+    balanced = losses.masked_huber_loss(pred, target, mask, weight=weight)
+    assert plain.item() == pytest.approx(2.5 / 5) and balanced.item() == pytest.approx(2.5 / 2)
+    pred2 = torch.zeros(1, 1, 3, 4)
+    pred2[0, 0, 1:3, 2:4] = 3.0  # now the big one is off everywhere: the same balanced loss
+    assert losses.masked_huber_loss(pred2, target, mask, weight=weight).item() == pytest.approx(2.5 / 2)
+    assert losses.masked_huber_loss(pred, target, torch.zeros_like(mask), weight=weight).item() == 0.0
+    with pytest.raises(ValueError, match="shape"):
+        losses.masked_huber_loss(pred, target, mask, weight=weight[..., :3])
+    with pytest.raises(ValueError, match="negative"):
+        losses.masked_huber_loss(pred, target, mask, weight=-weight)
+
+
+def test_balanced_loss_needs_the_weight_map(batch):
+    assert "weight" in batch and batch["weight"].shape == batch["mask"].shape
+    out = _perfect_outputs(batch)
+    out["params"] = out["params"] + 0.01
+    no_weight = {k: v for k, v in batch.items() if k != "weight"}
+    with pytest.raises(ValueError, match="weight"):
+        losses.centersnap_loss(out, no_weight)
+    _, plain = losses.centersnap_loss(out, no_weight, NetConfig(balance_objects=False))
+    _, balanced = losses.centersnap_loss(out, batch)
+    # a constant error is the same per cell, so the weighted and the plain mean agree
+    assert balanced["rotation"].item() == pytest.approx(plain["rotation"].item(), rel=1e-5)

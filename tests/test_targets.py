@@ -207,3 +207,15 @@ def test_bad_inputs_raise():
         targets.build_targets({"depth": scene["depth"]}, codes)
     with pytest.raises(ValueError, match="heatmap"):
         targets.build_targets(scene, codes, heatmap="disc")
+
+
+def test_object_balance_weights_sum_to_one_per_object():
+    rng = np.random.default_rng(11)
+    scene = targets.toy_scene(rng, 320, 240)
+    tg = targets.build_targets(scene, targets.random_codes(scene["shape_ids"], rng))
+    w, owner, mask = tg["weight"], tg["owner"], tg["mask"]
+    assert w.dtype == np.float32 and np.all(w[~mask] == 0) and np.all(w[mask] > 0)
+    for k in np.flatnonzero(tg["has_peak"]):
+        if np.any(owner == k):
+            assert w[owner == k].sum() == pytest.approx(1.0, rel=1e-6)
+    assert w.sum() == pytest.approx(len(np.unique(owner[mask])), rel=1e-5)
