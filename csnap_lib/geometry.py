@@ -312,8 +312,8 @@ def up_and_yaw_error_deg(R_pred, R_true) -> tuple[float, float]:
     R_true = _as_array(R_true, "R_true", (3, 3))
     if R_pred.ndim != 2 or R_true.ndim != 2:
         raise ValueError("up_and_yaw_error_deg: expects one 3x3 rotation each")
+    up = rotation_error_deg(R_pred, R_true, symmetric=True)
     y_p, y_t = R_pred[:, 1] / np.linalg.norm(R_pred[:, 1]), R_true[:, 1] / np.linalg.norm(R_true[:, 1])
-    up = float(np.degrees(np.arccos(np.clip(y_p @ y_t, -1.0, 1.0))))
     axis = np.cross(y_p, y_t)
     s, c = np.linalg.norm(axis), float(y_p @ y_t)
     if s < 1e-12:  # parallel (nothing to tilt) or opposite (any half turn about a perpendicular axis will do)
