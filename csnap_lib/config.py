@@ -92,6 +92,12 @@ class NetConfig:
     mask_threshold: float = 0.3  # loss mask: ground-truth heatmap above this value
     balance_objects: bool = True  # the 141-D loss weighs every object the same (cells weighted 1/count), not
     # every cell: a laptop owns ~180 cells of the course grid, a mug ~20 (targets.build_targets, "weight")
+    facing_bins: int = 24  # which way a camera, laptop or mug faces (geometry.facing_angle_deg), classified into
+    # this many 15-degree bins by extra channels of the parameter head (0: none): a regression of the 3x3 rotation
+    # hedges between the ways a small object could face and lands between them (notebook 08); a classification
+    # keeps the modes apart
+    lambda_facing: float = 5.0  # weight of the facing-angle cross-entropy (soft labels, see losses.facing_loss)
+    facing_label_sigma_bins: float = 1.0  # spread of the soft labels around the true angle, in bins
     peak_threshold: float = 0.3  # inference: heatmap peaks above this value
     lambda_heat: float = 100.0  # paper weights (Sec. III-D)
     lambda_o3d: float = 1.0

@@ -22,6 +22,7 @@ import numpy as np
 CLASS_NAMES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
 CATEGORY_NAMES = CLASS_NAMES[1:]
 SYMMETRIC_CLASS_IDS = (1, 2, 4)  # bottle, bowl, can
+FACING_CLASS_IDS = (3, 5, 6)  # camera, laptop, mug: the way they face (facing_angle_deg) is part of the pose
 MUG_CLASS_ID = 6
 
 NOCS_CAMERA = {"width": 640, "height": 480, "fx": 577.5, "fy": 577.5, "cx": 319.5, "cy": 239.5}
@@ -348,6 +349,18 @@ def facing_angle_deg(R, t) -> float:
     v, z = v / np.linalg.norm(v), z / np.linalg.norm(z)
     a = float(np.degrees(np.arctan2(np.cross(v, z) @ y, v @ z)))
     return 180.0 if a <= -180.0 else a
+
+
+def with_facing_angle(R, t, angle_deg: float) -> np.ndarray:
+    """``R`` turned about the object's own up (y) axis until :func:`facing_angle_deg` ``(R, t)`` is ``angle_deg``.
+
+    ``R @ rot_y(d)`` with ``d = angle_deg - facing_angle_deg(R, t)``: the up axis stays where it is, so only the
+    way the object faces changes (the network's classified facing angle replaces the regressed one this way,
+    ``inference.Predictor``; notebook 08).
+    """
+    R = _as_array(R, "R", (3, 3))
+    d = float(angle_deg) - facing_angle_deg(R, t)
+    return R @ rot_y(np.radians(d))
 
 
 def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:

@@ -8,7 +8,8 @@ location." The primitives here do exactly that on the stride-8 maps of ``models.
 * :func:`extract_peaks` -- cells that equal the maximum of their 3x3 neighbourhood and exceed a threshold;
 * :func:`read_vectors` -- the 141-D vector (or any map's channels) at each peak cell;
 * :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`), translation, scale;
-* :func:`peak_classes` -- the category from the semantic head at each peak.
+* :func:`peak_classes` -- the category from the semantic head at each peak;
+* :func:`facing_from_logits` -- the facing angle of a camera, laptop or mug from its facing bins.
 
 Paper vs. code: the official inference (``inference/inference_real.py``) runs skimage ``peak_local_max`` on a
 full-resolution heatmap (a 21x21 window, threshold 0.5, peaks sorted by distance to the image corner) and uses
@@ -29,6 +30,7 @@ import torch.nn.functional as F
 from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 TRANSLATION_MODES = ("peak", "regressed")
+FACING_MODES = ("classified", "regressed")
 
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
@@ -194,6 +196,34 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
     return (idx + start).numpy().astype(np.int64), score.numpy().astype(np.float32)
 
 
+def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
+    """Facing angle (degrees) and its confidence from facing-bin logits ``(K, bins)`` (notebook 08).
+
+    The most likely bin, refined within it by a parabola through the log-probabilities of that bin and its
+    two neighbours (exact for the Gaussian soft labels of ``losses.facing_soft_labels``, whose logarithm is a
+    parabola). Returns ``(angles (K,) in (-180, 180], confidence (K,))``, the confidence being the probability
+    of the three bins.
+    """
+    from csnap_lib.losses import facing_bin_centres
+
+    logits = torch.as_tensor(logits, dtype=torch.float32)
+    if logits.ndim != 2 or logits.shape[1] < 3:
+        raise ValueError(f"facing_from_logits: expected (K, bins) with bins >= 3, got {tuple(logits.shape)}")
+    if logits.shape[0] == 0:
+        return np.zeros(0), np.zeros(0)
+    logp = torch.log_softmax(logits.double(), dim=1)  # (K, bins)
+    bins = logp.shape[1]
+    k = logp.argmax(dim=1)  # (K,)
+    near = torch.stack([(k - 1) % bins, k, (k + 1) % bins], dim=1)  # (K, 3)
+    lm, l0, lp = torch.gather(logp, 1, near).unbind(1)
+    curv = lm - 2 * l0 + lp  # <= 0 at a maximum
+    offset = torch.where(curv < -1e-9, 0.5 * (lm - lp) / curv.clamp(max=-1e-9), torch.zeros_like(curv))
+    ang = facing_bin_centres(bins).double()[k] + offset.clamp(-1.0, 1.0) * (360.0 / bins)
+    ang = torch.remainder(ang + 180.0, 360.0) - 180.0
+    ang = torch.where(ang <= -180.0, ang + 360.0, ang)
+    return ang.numpy(), torch.exp(torch.stack([lm, l0, lp], 1)).sum(1).numpy()
+
+
 # ---- full prediction ---------------------------------------------------------------------------------
 # ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score,
 # rotation (SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
@@ -305,15 +335,23 @@ class Predictor:
     heatmap peak, refined below the cell size (:func:`subcell_offsets`): the heatmap is centred on the
     projection of ``t`` (``targets``, scale mode), and a convolutional network localises a peak better than
     it regresses an absolute position in metres (measured on the validation split in notebook 08).
+
+    ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
+    turns the regressed rotation about its own up axis until the object faces the way the facing bins say
+    (:func:`facing_from_logits`, ``geometry.with_facing_angle``); ``"regressed"`` keeps the SVD+ rotation of the
+    9 rotation channels as it is (the paper). Each detection's ``extras`` hold ``facing_deg`` and
+    ``facing_confidence`` of the bins, and ``R_regressed``.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
-                 translation: str = "peak"):
+                 translation: str = "peak", facing: str = "classified"):
         from csnap_lib.models.centersnap import default_device, inference_model
 
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
-        self.translation = translation
+        if facing not in FACING_MODES:
+            raise ValueError(f"facing must be one of {FACING_MODES}, got {facing!r}")
+        self.translation, self.facing = translation, facing
 
         self.device = torch.device(device) if device is not None else default_device()
         self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
@@ -401,10 +439,21 @@ class Predictor:
             rays = np.concatenate([uv, np.ones((len(peaks), 1))], axis=1) @ np.linalg.inv(K).T  # (K, 3), z = 1
             t = (rays * t[:, 2:3]).astype(t.dtype)  # the regressed depth along the peak's viewing ray
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
+        face, face_p = (facing_from_logits(read_vectors(out["facing"][0], peaks)) if "facing" in out
+                        else (None, None))
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
         dets = []
         for k, (row, col, score) in enumerate(peaks):
             sk = float(max(s[k], 1e-4))
+            extras = {"cell": (int(row), int(col))}
+            if face is not None and int(cls[k]) in geometry.FACING_CLASS_IDS:
+                extras.update(facing_deg=float(face[k]), facing_confidence=float(face_p[k]),
+                              R_regressed=R[k].astype(np.float64))
+                if self.facing == "classified":
+                    try:
+                        R[k] = geometry.with_facing_angle(R[k], t[k], face[k])
+                    except ValueError:  # seen straight along its up axis: the facing angle is undefined
+                        pass
             size = 2.0 * np.abs(pts[k]).max(axis=0)  # (3,) canonical extents, NOCS convention
             pc = pts[k] @ (sk * R[k]).T + t[k]  # (P, 3) p_cam = R (s p) + t
             box = geometry.box_corners(size) @ (sk * R[k]).T + t[k]
@@ -414,7 +463,7 @@ class Predictor:
                 pixel=np.array([(pix[k, 0] + 0.5) * scale_back[0] - 0.5, (pix[k, 1] + 0.5) * scale_back[1] - 0.5]),
                 R=R[k].astype(np.float64), t=t[k].astype(np.float64), s=sk, code=code[k].astype(np.float32),
                 points_canon=pts[k], points_cam=pc.astype(np.float32), size=size.astype(np.float64),
-                box_cam=box, extras={"cell": (int(row), int(col))}))
+                box_cam=box, extras=extras))
         return dets
 
 

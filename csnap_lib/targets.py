@@ -13,6 +13,8 @@ key           shape, dtype             meaning
 ``owner``     (H/8, W/8) int64         index of the owning object inside ``mask``, -1 elsewhere
 ``weight``    (H/8, W/8) float32       object balance: 1 / (number of cells its owner holds) inside ``mask``, 0
                                        elsewhere, so that every object weighs the same in the 141-D loss
+``facing``    (H/8, W/8) float32       the owner's facing angle in degrees (``geometry.facing_angle_deg``) inside
+                                       ``mask`` for a camera, laptop or mug; NaN elsewhere (no target)
 ``semantic``  (H/8, W/8) int64         class id per cell: segmentation, with each centre region set to its class
 ``depth``     (H/8, W/8) float32       clean depth (m): mean of the valid pixels of the 8x8 block, 0 = none valid
 ``centres``   (N, 2) float64           ``(u, v)`` pixel of each object's heatmap centre
@@ -357,8 +359,29 @@ def build_targets(scene: dict, codes: Codes, cfg=None, **settings) -> dict:
         counts = np.bincount(owner[mask], minlength=len(cls))
         weight[mask] = 1.0 / counts[owner[mask]]
 
+    # the facing angle of cameras, laptops and mugs (classified by the network into NetConfig.facing_bins bins)
+    facing = np.full(mask.shape, np.nan, dtype=np.float32)
+    angles = facing_angles(scene)
+    if np.any(mask):
+        facing[mask] = angles[owner[mask]]
+
     out.update(params=params, semantic=semantic, depth=block_mean_depth(scene["depth"], stride),
-               latent_unit=latent_unit(codes, net), weight=weight)
+               latent_unit=latent_unit(codes, net), weight=weight, facing=facing)
+    return out
+
+
+def facing_angles(scene: dict) -> np.ndarray:
+    """Each object's facing angle in degrees ``(N,)`` (``geometry.facing_angle_deg``), NaN unless it is a
+    camera, laptop or mug (``geometry.FACING_CLASS_IDS``) (notebook 06)."""
+    T = np.asarray(scene["T_cam_obj"], dtype=np.float64)
+    cls = np.asarray(scene["class_ids"], dtype=np.int64)
+    out = np.full(len(cls), np.nan, dtype=np.float32)
+    for k in range(len(cls)):
+        if int(cls[k]) in geometry.FACING_CLASS_IDS:
+            try:
+                out[k] = geometry.facing_angle_deg(T[k, :3, :3], T[k, :3, 3])
+            except ValueError:  # seen straight from above: no way it faces
+                pass
     return out
 
 
@@ -456,8 +479,8 @@ def stack_targets(targets: list[dict], device=None) -> dict:
     """Batch a list of :func:`build_targets` dicts into torch tensors for the loss (notebook 06).
 
     Returns ``heatmap (B, 1, h, w)``, ``params (B, 141, h, w)``, ``mask (B, 1, h, w)`` bool,
-    ``depth (B, 1, h, w)``, ``semantic (B, h, w)`` int64 and, when the dicts hold them, ``weight (B, 1, h, w)``
-    and ``latent_unit (B,)``.
+    ``depth (B, 1, h, w)``, ``semantic (B, h, w)`` int64 and, when the dicts hold them, ``weight (B, 1, h, w)``,
+    ``facing (B, h, w)`` (degrees, NaN = no target) and ``latent_unit (B,)``.
     """
     import torch
 
@@ -476,6 +499,8 @@ def stack_targets(targets: list[dict], device=None) -> dict:
     }
     if all("weight" in t for t in targets):
         out["weight"] = stack("weight", torch.float32).unsqueeze(1)  # (B, 1, h, w)
+    if all("facing" in t for t in targets):
+        out["facing"] = stack("facing", torch.float32)  # (B, h, w) degrees, NaN = no target
     if all("latent_unit" in t for t in targets):
         out["latent_unit"] = torch.tensor([float(t["latent_unit"]) for t in targets], device=device)  # (B,)
     return out

@@ -409,7 +409,7 @@ class NetSamples:
         return {"rgb": np.ascontiguousarray(rgb.transpose(2, 0, 1)),  # (3, H, W) uint8
                 "input_depth": depth[None].astype(np.float32),  # (1, H, W) m, noisy when augmenting
                 "heatmap": tg["heatmap"], "params": tg["params"], "mask": tg["mask"],
-                "semantic": tg["semantic"], "depth": tg["depth"], "weight": tg["weight"],
+                "semantic": tg["semantic"], "depth": tg["depth"], "weight": tg["weight"], "facing": tg["facing"],
                 "latent_unit": tg["latent_unit"], "index": index}
 
 
@@ -454,12 +454,14 @@ def quick_pose_figures(outputs: dict, batch: dict, cfg: Config) -> dict:
     """Validation figures read at the ground-truth centre cells (no peak search, notebook 07).
 
     For every object with a peak: is the predicted heatmap above ``peak_threshold`` at its centre cell
-    (``centre_recall``), the rotation error there after SVD+ (symmetry-aware for bottle, bowl and can) and the
-    translation error. Returns sums and counts to be averaged over the validation set.
+    (``centre_recall``), the rotation error there after SVD+ (symmetry-aware for bottle, bowl and can), the
+    translation error and, for cameras, laptops and mugs when the model has facing bins, the error of the
+    classified facing angle. Returns sums and counts to be averaged over the validation set.
     """
     from scipy import ndimage
 
     from . import geometry
+    from .inference import facing_from_logits
     from .targets import ROTATION, SCALE, TRANSLATION
 
     heat = outputs["heatmap"][:, 0].float().cpu().numpy()  # (B, h, w)
@@ -467,7 +469,9 @@ def quick_pose_figures(outputs: dict, batch: dict, cfg: Config) -> dict:
     gt_heat = batch["heatmap"][:, 0].cpu().numpy()
     gt = batch["params"].cpu().numpy()
     sem = batch["semantic"].cpu().numpy()
-    out = {"n": 0, "found": 0, "rot_deg": 0.0, "trans_cm": 0.0, "scale_pct": 0.0}
+    face = outputs["facing"].float().cpu() if "facing" in outputs and "facing" in batch else None
+    gt_face = batch["facing"].cpu().numpy() if face is not None else None
+    out = {"n": 0, "found": 0, "rot_deg": 0.0, "trans_cm": 0.0, "scale_pct": 0.0, "facing_n": 0, "facing_deg": 0.0}
     for b in range(heat.shape[0]):
         g = gt_heat[b]
         peaks = np.argwhere((g == ndimage.maximum_filter(g, size=3, mode="constant")) & (g > 0.5))  # GT centres
@@ -480,6 +484,10 @@ def quick_pose_figures(outputs: dict, batch: dict, cfg: Config) -> dict:
             out["rot_deg"] += geometry.rotation_error_deg(Rp, Rg, symmetric=cid in geometry.SYMMETRIC_CLASS_IDS)
             out["trans_cm"] += 100 * float(np.linalg.norm(pred[b, TRANSLATION, i, j] - gt[b, TRANSLATION, i, j]))
             out["scale_pct"] += 100 * abs(float(pred[b, SCALE, i, j][0] / gt[b, SCALE, i, j][0]) - 1)
+            if face is not None and np.isfinite(gt_face[b, i, j]):
+                a = float(facing_from_logits(face[b, :, i, j][None])[0][0])
+                out["facing_n"] += 1
+                out["facing_deg"] += abs((a - float(gt_face[b, i, j]) + 180.0) % 360.0 - 180.0)
     return out
 
 
@@ -499,8 +507,8 @@ def validate(model, loader, cfg: Config, device, max_batches: int | None = None)
 
     model.eval()
     sums: dict = {}
-    pose = {"n": 0, "found": 0, "rot_deg": 0.0, "trans_cm": 0.0, "scale_pct": 0.0}
-    batches = 0
+    pose: dict = {}
+    batches, has_facing = 0, False
     for k, batch in enumerate(loader):
         if max_batches is not None and k >= max_batches:
             break
@@ -508,15 +516,18 @@ def validate(model, loader, cfg: Config, device, max_batches: int | None = None)
         with autocast_context(device):
             out = model(batch["rgb"], batch["input_depth"])
         total, parts = centersnap_loss(out, batch, cfg)
+        has_facing = has_facing or "facing" in out
         for name, v in {"total": total, **parts}.items():
             sums[name] = sums.get(name, 0.0) + float(v)
         for name, v in quick_pose_figures(out, batch, cfg).items():
-            pose[name] += v
+            pose[name] = pose.get(name, 0) + v
         batches += 1
     res = {f"val_{k}": v / max(batches, 1) for k, v in sums.items()}
-    n = max(pose["n"], 1)
-    res.update(val_centre_recall=pose["found"] / n, val_rot_deg=pose["rot_deg"] / n,
-               val_trans_cm=pose["trans_cm"] / n, val_scale_pct=pose["scale_pct"] / n)
+    n = max(pose.get("n", 0), 1)
+    res.update(val_centre_recall=pose.get("found", 0) / n, val_rot_deg=pose.get("rot_deg", 0.0) / n,
+               val_trans_cm=pose.get("trans_cm", 0.0) / n, val_scale_pct=pose.get("scale_pct", 0.0) / n)
+    if has_facing:  # mean facing-angle error of the cameras, laptops and mugs at their centres (facing bins)
+        res["val_facing_deg"] = pose["facing_deg"] / pose["facing_n"] if pose.get("facing_n") else float("nan")
     return res
 
 
@@ -691,7 +702,9 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
             if progress:
                 print(f"epoch {state['epoch']:2d}: train {row['train_total']:.3f}  val {val['val_total']:.3f}  "
                       f"centre recall {val['val_centre_recall']:.2f}  rot {val['val_rot_deg']:.1f} deg  "
-                      f"trans {val['val_trans_cm']:.1f} cm  ({state['elapsed']:.0f} s)", flush=True)
+                      f"trans {val['val_trans_cm']:.1f} cm  "
+                      + (f"facing {val['val_facing_deg']:.1f} deg  " if "val_facing_deg" in val else "")
+                      + f"({state['elapsed']:.0f} s)", flush=True)
             if on_epoch_end is not None:
                 on_epoch_end(history)
         if world > 1:  # everyone follows rank 0's early-stopping decision

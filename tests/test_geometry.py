@@ -157,3 +157,15 @@ def test_facing_angle_follows_the_turn_and_ignores_where_the_object_stands():
         g.facing_angle_deg(up, np.zeros(3))
     with pytest.raises(ValueError):
         g.facing_angle_deg(np.eye(3), np.array([0.0, 1.0, 0.0]))  # looking along the up axis
+
+
+def test_with_facing_angle_turns_about_the_up_axis_only():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        R, t = g.random_rotation(rng), rng.normal(size=3) + np.array([0, 0, 2.0])
+        a = float(rng.uniform(-180, 180))
+        R2 = g.with_facing_angle(R, t, a)
+        assert g.is_rotation(R2) and np.allclose(R2[:, 1], R[:, 1])  # up axis unchanged
+        assert abs((g.facing_angle_deg(R2, t) - a + 180) % 360 - 180) < 1e-6
+        assert np.allclose(g.with_facing_angle(R, t, g.facing_angle_deg(R, t)), R)
+    assert set(g.FACING_CLASS_IDS).isdisjoint(g.SYMMETRIC_CLASS_IDS) and len(g.FACING_CLASS_IDS) == 3

@@ -8,18 +8,20 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import geometry, inference, paths
+from csnap_lib import geometry, inference, losses, paths
 from csnap_lib.config import preset
 from csnap_lib.models.autoencoder import build_autoencoder
 from csnap_lib.models.centersnap import CenterSnap
-from csnap_lib.targets import ROTATION, SCALE, TRANSLATION
+from csnap_lib.targets import PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 CFG = preset("tiny")
 SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 
 
-def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak"):
-    """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``."""
+def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak", class_id=4,
+                       facing=None, facing_mode="classified"):
+    """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``; with
+    ``facing`` (degrees) the facing bins say that angle."""
     model = CenterSnap(CFG)
     with torch.no_grad():
         for head in (model.heatmap_head, model.params_head, model.semantic_head):
@@ -28,8 +30,12 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation=
         model.params_head.predictor.bias[ROTATION] = torch.eye(3).reshape(9) * 2.0  # SVD+ -> identity
         model.params_head.predictor.bias[TRANSLATION] = torch.tensor(t)
         model.params_head.predictor.bias[SCALE] = s
-        model.semantic_head.predictor.bias[4] = 5.0  # "can" everywhere
-    pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation)
+        model.semantic_head.predictor.bias[class_id] = 5.0  # "can" everywhere by default
+        if facing is not None:
+            labels = losses.facing_soft_labels(torch.tensor([float(facing)]), CFG.net.facing_bins)[0]
+            model.params_head.predictor.bias[PARAM_DIM:] = torch.log(labels + 1e-6)
+    pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation,
+                               facing=facing_mode)
     if peak_cell is not None:
         original = pred.maps
 
@@ -154,3 +160,21 @@ def test_translation_mode_is_checked():
     model = CenterSnap(CFG)
     with pytest.raises(ValueError, match="translation must be one of"):
         inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation="ray")
+
+
+def test_the_facing_bins_turn_a_camera_about_its_up_axis():
+    rgb, depth, K = *_rgbd(), geometry.intrinsics(160, 120)
+    kw = dict(peak_cell=(7, 9), class_id=3, facing=-100.0)  # a camera, its front turned 100 degrees
+    d = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw))[0]
+    assert d.class_name == "camera" and geometry.is_rotation(d.R)
+    assert abs(geometry.facing_angle_deg(d.R, d.t) - -100.0) < 1.0 and abs(d.extras["facing_deg"] + 100) < 1.0
+    assert d.extras["facing_confidence"] > 0.8  # soft labels one bin wide: ~0.88 in three bins
+    assert geometry.rotation_error_deg(d.R, np.eye(3), symmetric=True) < 0.5  # the up axis stays
+    assert np.allclose(d.extras["R_regressed"], np.eye(3), atol=1e-3)
+    assert np.allclose(d.points_cam, d.points_canon @ (d.s * d.R).T + d.t, atol=1e-5)  # posed with the new R
+    kept = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, facing_mode="regressed"))[0]
+    assert np.allclose(kept.R, np.eye(3), atol=1e-3) and abs(kept.extras["facing_deg"] + 100) < 1.0
+    can = inference.predict(rgb, depth, K, predictor=_planted_predictor(peak_cell=(7, 9), facing=-100.0))[0]
+    assert np.allclose(can.R, np.eye(3), atol=1e-3) and "facing_deg" not in can.extras  # symmetric: untouched
+    with pytest.raises(ValueError, match="facing must be one of"):
+        inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, facing="both")

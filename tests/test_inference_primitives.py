@@ -137,3 +137,19 @@ def test_subcell_offsets_recover_a_fractional_centre():
     assert np.allclose(inference.subcell_offsets(flat, [(0, 2, 1.0)]), [[0.0, 0.0]])
     assert np.allclose(inference.subcell_offsets(flat, [(3, 3, 0.8)]), [[0.0, 0.5]])
     assert np.allclose(inference.subcell_offsets(np.ones((5, 5)), [(2, 2, 1.0)]), [[0.0, 0.0]])
+
+
+def test_facing_from_logits_recovers_angles_between_bin_centres():
+    from csnap_lib import losses
+
+    truth = torch.tensor([-179.0, -100.0, -3.7, 0.0, 41.2, 97.5, 180.0])
+    logits = torch.log(losses.facing_soft_labels(truth, 24) + 1e-9)  # (7, 24)
+    ang, conf = inference.facing_from_logits(logits)
+    err = (ang - truth.numpy() + 180.0) % 360.0 - 180.0
+    assert np.all(np.abs(err) < 1.0) and np.all((ang > -180.0) & (ang <= 180.0))
+    assert np.all(conf > 0.8)
+    flat_ang, flat_conf = inference.facing_from_logits(torch.zeros(1, 24))  # no idea: 3 of 24 bins
+    assert np.isclose(flat_conf[0], 3 / 24)
+    assert inference.facing_from_logits(torch.zeros(0, 24))[0].shape == (0,)
+    with pytest.raises(ValueError, match="bins"):
+        inference.facing_from_logits(torch.zeros(3))

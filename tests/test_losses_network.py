@@ -152,3 +152,54 @@ def test_balanced_loss_needs_the_weight_map(batch):
     _, balanced = losses.centersnap_loss(out, batch)
     # a constant error is the same per cell, so the weighted and the plain mean agree
     assert balanced["rotation"].item() == pytest.approx(plain["rotation"].item(), rel=1e-5)
+
+
+def test_facing_soft_labels_peak_at_the_nearest_bin_and_wrap_around():
+    centres = losses.facing_bin_centres(24)
+    assert centres[0].item() == pytest.approx(-172.5) and centres[-1].item() == pytest.approx(172.5)
+    lab = losses.facing_soft_labels(torch.tensor([-172.5, 179.0, 10.0]), 24)
+    assert torch.allclose(lab.sum(-1), torch.ones(3))
+    assert lab.argmax(-1).tolist() == [0, 23, 12]
+    assert lab[0, 23] == pytest.approx(lab[0, 1].item(), rel=1e-5)  # -172.5 sits between bins 23 and 1
+    assert lab[1, 0] > lab[1, 22]  # 179 is 6.5 degrees from bin 0 (-172.5) across the wrap, 21.5 from bin 22
+    with pytest.raises(ValueError, match="at least 2"):
+        losses.facing_bin_centres(1)
+
+
+def test_facing_loss_prefers_the_true_angle_and_ignores_cells_without_target():
+    target = torch.full((1, 2, 3), float("nan"))
+    target[0, 0, 0], target[0, 1, 2] = 40.0, -120.0
+    good = torch.log(losses.facing_soft_labels(torch.nan_to_num(target), 24)).permute(0, 3, 1, 2)  # (1, 24, 2, 3)
+    bad = good.roll(12, dims=1)  # the same shape of belief, half a turn off
+    assert losses.facing_loss(good, target) < losses.facing_loss(bad, target) - 1.0
+    noisy = good.clone()
+    noisy[:, :, 0, 1] = 50 * torch.randn(24)  # a cell without target: changes nothing
+    assert losses.facing_loss(noisy, target).item() == pytest.approx(losses.facing_loss(good, target).item())
+    # the weighted mean: all the weight on the -120 cell gives that cell's cross-entropy
+    w = torch.zeros(1, 1, 2, 3)
+    w[0, 0, 1, 2] = 1.0
+    half = good.clone()
+    half[:, :, 0, 0] = bad[:, :, 0, 0]
+    lab = losses.facing_soft_labels(torch.tensor(-120.0), 24)
+    ce = -(lab * torch.log_softmax(good[0, :, 1, 2], 0)).sum()
+    assert losses.facing_loss(half, target, w).item() == pytest.approx(ce.item(), rel=1e-5)
+    empty = losses.facing_loss(good.requires_grad_(True), torch.full((1, 2, 3), float("nan")))
+    assert empty.item() == 0.0 and empty.requires_grad
+    with pytest.raises(ValueError, match="target must be"):
+        losses.facing_loss(good, target[:, :1])
+
+
+def test_total_includes_the_facing_term(batch):
+    cfg = NetConfig()
+    torch.manual_seed(1)
+    out = {k: v + 0.1 * torch.randn_like(v) for k, v in _perfect_outputs(batch).items()}
+    b, _, h, w = batch["params"].shape
+    out["facing"] = torch.randn(b, cfg.facing_bins, h, w)
+    assert torch.isfinite(batch["facing"]).any()  # the toy scenes hold a camera and a mug
+    total, parts = losses.centersnap_loss(out, batch, cfg)
+    rest = (cfg.lambda_heat * parts["heatmap"] + cfg.lambda_o3d * parts["o3d"] + cfg.lambda_depth * parts["depth"]
+            + cfg.lambda_sem * parts["semantic"])
+    assert parts["facing"] > 0
+    assert total.item() == pytest.approx((rest + cfg.lambda_facing * parts["facing"]).item(), rel=1e-5)
+    with pytest.raises(ValueError, match="facing"):
+        losses.centersnap_loss(out, {k: v for k, v in batch.items() if k != "facing"}, cfg)

@@ -30,7 +30,8 @@ def test_output_shapes_for_every_preset(model, name):
     rgb, depth = _inputs(1, h, w)
     with torch.no_grad():
         out = model(rgb, depth)
-    expect = {"heatmap": 1, "params": PARAM_DIM, "depth": 1, "semantic": NUM_CLASSES}
+    expect = {"heatmap": 1, "params": PARAM_DIM, "depth": 1, "semantic": NUM_CLASSES,
+              "facing": preset(name).net.facing_bins}
     assert set(out) == set(expect)
     for key, c in expect.items():
         assert out[key].shape == (1, c, h // 8, w // 8), key
@@ -45,6 +46,17 @@ def test_sizes_divisible_by_8_only_and_batch_independence(model):
     assert both["params"].shape == (2, PARAM_DIM, 17, 25)
     for key in both:  # in eval mode each image is processed on its own
         torch.testing.assert_close(both[key][1:], one[key], rtol=1e-4, atol=1e-5)
+
+
+def test_facing_bins_can_be_switched_off_and_bad_counts_raise():
+    from dataclasses import replace
+
+    net = preset("tiny").net
+    with torch.no_grad():
+        out = centersnap.CenterSnap(replace(net, facing_bins=0)).eval()(*_inputs(1, 120, 160))
+    assert "facing" not in out and out["params"].shape[1] == PARAM_DIM
+    with pytest.raises(ValueError, match="facing_bins"):
+        centersnap.CenterSnap(replace(net, facing_bins=1))
 
 
 def test_bad_inputs_raise(model):

@@ -219,3 +219,23 @@ def test_object_balance_weights_sum_to_one_per_object():
         if np.any(owner == k):
             assert w[owner == k].sum() == pytest.approx(1.0, rel=1e-6)
     assert w.sum() == pytest.approx(len(np.unique(owner[mask])), rel=1e-5)
+
+
+def test_facing_map_holds_each_owners_facing_angle():
+    rng = np.random.default_rng(12)
+    scene = targets.toy_scene(rng, 320, 240)  # one object of each category
+    tg = targets.build_targets(scene, targets.random_codes(scene["shape_ids"], rng))
+    facing, owner, mask = tg["facing"], tg["owner"], tg["mask"]
+    assert facing.dtype == np.float32 and np.all(np.isnan(facing[~mask]))
+    seen = set()
+    for k in np.unique(owner[mask]):
+        cls, T = int(scene["class_ids"][k]), scene["T_cam_obj"][k]
+        cells = facing[owner == k]
+        if cls in geometry.FACING_CLASS_IDS:
+            assert np.allclose(cells, geometry.facing_angle_deg(T[:3, :3], T[:3, 3]), atol=1e-3)
+            seen.add(cls)
+        else:
+            assert np.all(np.isnan(cells)), geometry.CLASS_NAMES[cls]  # bottle, bowl, can: no facing
+    assert seen == set(geometry.FACING_CLASS_IDS)
+    batch = targets.stack_targets([tg, tg])
+    assert batch["facing"].shape == (2, *mask.shape)

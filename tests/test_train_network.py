@@ -35,7 +35,7 @@ def test_training_lowers_every_loss_term(data_root, tmp_path):
     _, hist = train.train_network(cfg, checkpoint_path=tmp_path / "ck.pt", weights_path=tmp_path / "w.pt",
                                   progress=False)
     terms = [k for k in hist if k.startswith("train_")]
-    assert {"train_heatmap", "train_o3d", "train_depth", "train_semantic", "train_rotation"} <= set(terms)
+    assert {"train_heatmap", "train_o3d", "train_depth", "train_semantic", "train_rotation", "train_facing"} <= set(terms)
     for k in terms:
         first, last = hist[k][0], min(hist[k][-3:])
         assert last < first, f"{k} did not fall: {first:.4f} -> {last:.4f}"

@@ -20,6 +20,9 @@
   ``depth``     (B, 1, H/8, W/8)      auxiliary depth (m) at stride 8 (the loss compares with the clean
                                       depth averaged over each 8x8 block)
   ``semantic``  (B, 7, H/8, W/8)      class logits, background + 6 categories, read at each peak
+  ``facing``    (B, F, H/8, W/8)      logits of the ``F = NetConfig.facing_bins`` bins of the facing angle
+                                      (``geometry.facing_angle_deg``) of a camera, laptop or mug, read at
+                                      its peak; extra channels of the parameter head; absent when F = 0
   ============  ====================  =================================================================
 
 Paper vs. code: the official network has a separate 128-channel latent head and 13-channel pose head,
@@ -74,7 +77,10 @@ class CenterSnap(nn.Module):
         self.backbone = ResNet18FPN(net.stem_channels, net.fpn_channels)
         c, hc = net.fpn_channels, net.head_channels
         self.heatmap_head = MergeHead(c, hc, 1)
-        self.params_head = MergeHead(c, hc, PARAM_DIM)
+        self.facing_bins = int(net.facing_bins)
+        if self.facing_bins == 1 or self.facing_bins < 0:
+            raise ValueError(f"NetConfig.facing_bins must be 0 (none) or at least 2, got {net.facing_bins}")
+        self.params_head = MergeHead(c, hc, PARAM_DIM + self.facing_bins)  # the facing logits ride along
         self.depth_head = MergeHead(c, hc, 1)
         self.semantic_head = MergeHead(c, hc, NUM_CLASSES)
         self.fused_heads = None  # inference_model sets a FusedMergeHeads of the four heads
@@ -135,6 +141,9 @@ class CenterSnap(nn.Module):
                 "depth": self.depth_head(pyramid),  # (B, 1, H/8, W/8)
                 "semantic": self.semantic_head(pyramid),  # (B, 7, H/8, W/8)
             }
+        if self.facing_bins:  # the parameter head's last channels are the facing-angle logits
+            p = out["params"]
+            out["params"], out["facing"] = p[:, :PARAM_DIM], p[:, PARAM_DIM:]
         return {k: v[..., :ho, :wo].float() for k, v in out.items()}
 
 
