@@ -338,20 +338,25 @@ class Predictor:
 
     ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
     turns the regressed rotation about its own up axis until the object faces the way the facing bins say
-    (:func:`facing_from_logits`, ``geometry.with_facing_angle``); ``"regressed"`` keeps the SVD+ rotation of the
-    9 rotation channels as it is (the paper). Each detection's ``extras`` hold ``facing_deg`` and
-    ``facing_confidence`` of the bins, and ``R_regressed``.
+    (:func:`facing_from_logits`, ``geometry.with_facing_angle``), when the bins are confident: their three
+    most likely neighbouring bins hold at least ``facing_min_confidence`` (0.5, chosen on the validation split,
+    notebook 08) of the probability; otherwise, and always with ``"regressed"``, the SVD+ rotation of the 9
+    rotation channels stays as it is (the paper). Each such detection's ``extras`` hold ``facing_deg`` and
+    ``facing_confidence`` of the bins, ``facing_used`` and ``R_regressed``.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
-                 translation: str = "peak", facing: str = "classified"):
+                 translation: str = "peak", facing: str = "classified", facing_min_confidence: float = 0.5):
         from csnap_lib.models.centersnap import default_device, inference_model
 
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
         if facing not in FACING_MODES:
             raise ValueError(f"facing must be one of {FACING_MODES}, got {facing!r}")
+        if not 0.0 <= float(facing_min_confidence) <= 1.0:
+            raise ValueError(f"facing_min_confidence must be in [0, 1], got {facing_min_confidence}")
         self.translation, self.facing = translation, facing
+        self.facing_min_confidence = float(facing_min_confidence)
 
         self.device = torch.device(device) if device is not None else default_device()
         self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
@@ -449,7 +454,9 @@ class Predictor:
             if face is not None and int(cls[k]) in geometry.FACING_CLASS_IDS:
                 extras.update(facing_deg=float(face[k]), facing_confidence=float(face_p[k]),
                               R_regressed=R[k].astype(np.float64))
-                if self.facing == "classified":
+                used = self.facing == "classified" and face_p[k] >= self.facing_min_confidence
+                extras["facing_used"] = bool(used)
+                if used:
                     try:
                         R[k] = geometry.with_facing_angle(R[k], t[k], face[k])
                     except ValueError:  # seen straight along its up axis: the facing angle is undefined

@@ -297,8 +297,8 @@ def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tenso
     ``outputs`` is the dict of ``CenterSnap.forward``, ``targets`` that of ``targets.stack_targets`` (its
     ``latent_unit`` sets the unit of the code channels unless ``NetConfig.latent_unit`` is positive). Returns
     ``(total, parts)`` where ``parts`` holds the detached terms ``heatmap``, ``o3d``, the four O3d groups,
-    ``depth``, ``semantic`` and, when the model has facing bins, ``facing`` (unweighted). A term whose output is missing from ``outputs`` is skipped, so a
-    heatmap-only model trains with the same function.
+    ``depth``, ``semantic`` and, when the model has facing bins, ``facing`` (unweighted). A term whose output
+    is missing from ``outputs`` is skipped, so a heatmap-only model trains with the same function.
     """
     net = _net_cfg(cfg)
     terms, parts = [], {}

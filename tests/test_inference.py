@@ -19,7 +19,7 @@ SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 
 
 def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak", class_id=4,
-                       facing=None, facing_mode="classified"):
+                       facing=None, facing_mode="classified", min_confidence=0.5):
     """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``; with
     ``facing`` (degrees) the facing bins say that angle."""
     model = CenterSnap(CFG)
@@ -35,7 +35,7 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation=
             labels = losses.facing_soft_labels(torch.tensor([float(facing)]), CFG.net.facing_bins)[0]
             model.params_head.predictor.bias[PARAM_DIM:] = torch.log(labels + 1e-6)
     pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation,
-                               facing=facing_mode)
+                               facing=facing_mode, facing_min_confidence=min_confidence)
     if peak_cell is not None:
         original = pred.maps
 
@@ -172,9 +172,14 @@ def test_the_facing_bins_turn_a_camera_about_its_up_axis():
     assert geometry.rotation_error_deg(d.R, np.eye(3), symmetric=True) < 0.5  # the up axis stays
     assert np.allclose(d.extras["R_regressed"], np.eye(3), atol=1e-3)
     assert np.allclose(d.points_cam, d.points_canon @ (d.s * d.R).T + d.t, atol=1e-5)  # posed with the new R
+    assert d.extras["facing_used"]
     kept = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, facing_mode="regressed"))[0]
     assert np.allclose(kept.R, np.eye(3), atol=1e-3) and abs(kept.extras["facing_deg"] + 100) < 1.0
+    unsure = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, min_confidence=0.95))[0]
+    assert np.allclose(unsure.R, np.eye(3), atol=1e-3) and not unsure.extras["facing_used"]  # not confident enough
     can = inference.predict(rgb, depth, K, predictor=_planted_predictor(peak_cell=(7, 9), facing=-100.0))[0]
     assert np.allclose(can.R, np.eye(3), atol=1e-3) and "facing_deg" not in can.extras  # symmetric: untouched
     with pytest.raises(ValueError, match="facing must be one of"):
         inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, facing="both")
+    with pytest.raises(ValueError, match="facing_min_confidence"):
+        inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, facing_min_confidence=1.5)

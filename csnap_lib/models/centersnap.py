@@ -27,10 +27,11 @@
 
 Paper vs. code: the official network has a separate 128-channel latent head and 13-channel pose head,
 full-resolution heatmap / depth / segmentation heads, and regresses every parameter x100. The course keeps
-all heads at the paper's stride R = 8, one 141-channel head, and physical units (the loss measures each
-channel group in its own unit, see ``losses``). The semantic head is trained by the official code too, but
-its class ids came from Mask R-CNN detections at evaluation; the course reads the class at each peak from
-its own semantic head, so no external detector is needed.
+all heads at the paper's stride R = 8, one 141-channel head (with the course's facing-bin channels beside the
+141), and physical units (the loss measures each channel group in its own unit, see ``losses``). The
+semantic head is trained by the official code too, but its class ids came from Mask R-CNN detections at
+evaluation; the course reads the class at each peak from its own semantic head, so no external detector is
+needed.
 
 Speed on CPU: :func:`prepare_model` puts the weights in ``channels_last`` and :func:`autocast_context` runs
 bf16 autocast on CPUs with native bf16 (AMX / AVX512-BF16), fp32 otherwise; CUDA when present.
@@ -78,8 +79,8 @@ class CenterSnap(nn.Module):
         c, hc = net.fpn_channels, net.head_channels
         self.heatmap_head = MergeHead(c, hc, 1)
         self.facing_bins = int(net.facing_bins)
-        if self.facing_bins == 1 or self.facing_bins < 0:
-            raise ValueError(f"NetConfig.facing_bins must be 0 (none) or at least 2, got {net.facing_bins}")
+        if self.facing_bins in (1, 2) or self.facing_bins < 0:
+            raise ValueError(f"NetConfig.facing_bins must be 0 (none) or at least 3, got {net.facing_bins}")
         self.params_head = MergeHead(c, hc, PARAM_DIM + self.facing_bins)  # the facing logits ride along
         self.depth_head = MergeHead(c, hc, 1)
         self.semantic_head = MergeHead(c, hc, NUM_CLASSES)
