@@ -73,14 +73,15 @@ def bench_network(repeat: int = 30) -> dict:
     bf16, fp32 otherwise; CUDA when present); ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
     fp32 weights) under bf16 autocast; ``..._min`` the fastest call (on
     a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``: peak
-    extraction on a 640x480 output, reading 6 vectors, SVD+, decoding 6 shape codes with the course's decoder
+    extraction on a 640x480 output, reading 6 vectors, SVD+, the centre on the sub-cell peak's ray, the facing
+    bins read and applied (to all 6, the most work), decoding 6 shape codes with the course's decoder
     (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the paper's 2048) and moving the points
-    into the camera frame.
+    into the camera frame, the steps of ``inference.Predictor.decode``.
     """
     import numpy as np
     import torch
 
-    from csnap_lib import inference
+    from csnap_lib import geometry, inference
     from csnap_lib.config import preset
     from csnap_lib.models import centersnap
     from csnap_lib.models.autoencoder import PointCloudAE
@@ -116,12 +117,19 @@ def bench_network(repeat: int = 30) -> dict:
         heat[r - 1:r + 2, c - 1:c + 2] = 0.5
         heat[r, c] = 0.9
     params = rng.normal(size=(141, 60, 80)).astype(np.float32)
+    facing = rng.normal(size=(24, 60, 80)).astype(np.float32)  # facing-bin logits
+    K = geometry.intrinsics(640, 480)
     for label, n_points in (("reconstruction_ms", preset("course").ae.n_out_points), ("reconstruction_ms_2048", 2048)):
         ae = PointCloudAE(128, n_points).eval()
 
-        def reconstruct(ae=ae):
+        def reconstruct(ae=ae):  # as Predictor.decode: peaks, vectors, the peak's ray, facing, decoding, posing
             peaks = inference.extract_peaks(heat, 0.3)
             code, R, t, s = inference.split_params(torch.from_numpy(inference.read_vectors(params, peaks)))
+            uv = inference.cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks]) + 8 * inference.subcell_offsets(
+                heat, peaks)[:, ::-1]
+            t = torch.from_numpy(np.c_[uv, np.ones(len(peaks))] @ np.linalg.inv(K).T).float() * t[:, 2:3]
+            face, conf = inference.facing_from_logits(inference.read_vectors(facing, peaks))
+            R = torch.from_numpy(geometry.with_facing_angle(R.numpy(), t.numpy(), face)).float()  # all 6 turned
             pts = ae.decode(code)  # (6, n_points, 3) canonical
             return (s[:, None, None] * pts) @ R.transpose(1, 2) + t[:, None, :]  # (6, n_points, 3) camera
 

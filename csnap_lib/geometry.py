@@ -351,16 +351,34 @@ def facing_angle_deg(R, t) -> float:
     return 180.0 if a <= -180.0 else a
 
 
-def with_facing_angle(R, t, angle_deg: float) -> np.ndarray:
+def with_facing_angle(R, t, angle_deg) -> np.ndarray:
     """``R`` turned about the object's own up (y) axis until :func:`facing_angle_deg` ``(R, t)`` is ``angle_deg``.
 
     ``R @ rot_y(d)`` with ``d = angle_deg - facing_angle_deg(R, t)``: the up axis stays where it is, so only the
     way the object faces changes (the network's classified facing angle replaces the regressed one this way,
-    ``inference.Predictor``; notebook 08).
+    ``inference.Predictor``; notebook 08). Batched too: ``R`` (..., 3, 3), ``t`` (..., 3), ``angle_deg`` (...)
+    in one vectorised step. A ``ValueError`` when a facing angle is undefined (see :func:`facing_angle_deg`).
     """
     R = _as_array(R, "R", (3, 3))
-    d = float(angle_deg) - facing_angle_deg(R, t)
-    return R @ rot_y(np.radians(d))
+    t = _as_array(t, "t", (3,))
+    a = np.asarray(angle_deg, dtype=np.float64)
+    if t.shape[:-1] != R.shape[:-2] or a.shape != R.shape[:-2]:
+        raise ValueError(f"with_facing_angle: R {R.shape}, t {t.shape} and angle_deg {a.shape} disagree")
+    y = R[..., :, 1] / np.linalg.norm(R[..., :, 1], axis=-1, keepdims=True)
+    n_t = np.linalg.norm(t, axis=-1, keepdims=True)
+    if np.any(n_t == 0):
+        raise ValueError("with_facing_angle: the position t must not be zero")
+    v = -t / n_t  # towards the camera
+    v = v - np.sum(v * y, -1, keepdims=True) * y  # both within the object's horizontal plane
+    z = R[..., :, 2] - np.sum(R[..., :, 2] * y, -1, keepdims=True) * y
+    if np.any(np.linalg.norm(v, axis=-1) < 1e-9) or np.any(np.linalg.norm(z, axis=-1) < 1e-9):
+        raise ValueError("with_facing_angle: the camera looks along the object's up axis (or +z is vertical)")
+    current = np.arctan2(np.sum(np.cross(v, z) * y, -1), np.sum(v * z, -1))  # facing_angle_deg, in radians
+    d = np.radians(a) - current
+    c, s = np.cos(d), np.sin(d)
+    turn = np.zeros(R.shape)
+    turn[..., 0, 0], turn[..., 0, 2], turn[..., 1, 1], turn[..., 2, 0], turn[..., 2, 2] = c, s, 1.0, -s, c
+    return R @ turn  # rot_y(d) for each
 
 
 def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:

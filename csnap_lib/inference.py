@@ -204,24 +204,24 @@ def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
     parabola). Returns ``(angles (K,) in (-180, 180], confidence (K,))``, the confidence being the probability
     of the three bins.
     """
-    from csnap_lib.losses import facing_bin_centres
-
-    logits = torch.as_tensor(logits, dtype=torch.float32)
-    if logits.ndim != 2 or logits.shape[1] < 3:
-        raise ValueError(f"facing_from_logits: expected (K, bins) with bins >= 3, got {tuple(logits.shape)}")
-    if logits.shape[0] == 0:
+    x = logits.detach().cpu().double().numpy() if isinstance(logits, torch.Tensor) else np.asarray(logits, np.float64)
+    if x.ndim != 2 or x.shape[1] < 3:
+        raise ValueError(f"facing_from_logits: expected (K, bins) with bins >= 3, got {tuple(x.shape)}")
+    if x.shape[0] == 0:
         return np.zeros(0), np.zeros(0)
-    logp = torch.log_softmax(logits.double(), dim=1)  # (K, bins)
-    bins = logp.shape[1]
-    k = logp.argmax(dim=1)  # (K,)
-    near = torch.stack([(k - 1) % bins, k, (k + 1) % bins], dim=1)  # (K, 3)
-    lm, l0, lp = torch.gather(logp, 1, near).unbind(1)
+    K, bins = x.shape
+    x = x - x.max(axis=1, keepdims=True)
+    logp = x - np.log(np.exp(x).sum(axis=1, keepdims=True))  # log-softmax (K, bins)
+    k = logp.argmax(axis=1)  # (K,)
+    rows = np.arange(K)
+    lm, l0, lp = logp[rows, (k - 1) % bins], logp[rows, k], logp[rows, (k + 1) % bins]
     curv = lm - 2 * l0 + lp  # <= 0 at a maximum
-    offset = torch.where(curv < -1e-9, 0.5 * (lm - lp) / curv.clamp(max=-1e-9), torch.zeros_like(curv))
-    ang = facing_bin_centres(bins).double()[k] + offset.clamp(-1.0, 1.0) * (360.0 / bins)
-    ang = torch.remainder(ang + 180.0, 360.0) - 180.0
-    ang = torch.where(ang <= -180.0, ang + 360.0, ang)
-    return ang.numpy(), torch.exp(torch.stack([lm, l0, lp], 1)).sum(1).numpy()
+    offset = np.where(curv < -1e-9, 0.5 * (lm - lp) / np.minimum(curv, -1e-9), 0.0)
+    w = 360.0 / bins
+    ang = -180.0 + w * (k + 0.5) + np.clip(offset, -1.0, 1.0) * w  # the bin centre (losses.facing_bin_centres)
+    ang = np.remainder(ang + 180.0, 360.0) - 180.0
+    ang = np.where(ang <= -180.0, ang + 360.0, ang)
+    return ang, np.exp(lm) + np.exp(l0) + np.exp(lp)
 
 
 # ---- full prediction ---------------------------------------------------------------------------------
@@ -338,8 +338,8 @@ class Predictor:
 
     ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
     turns the regressed rotation about its own up axis until the object faces the way the facing bins say
-    (:func:`facing_from_logits`, ``geometry.with_facing_angle``), when the bins are confident: their three
-    most likely neighbouring bins hold at least ``facing_min_confidence`` (0.5, chosen on the validation split,
+    (:func:`facing_from_logits`, ``geometry.with_facing_angle``), when the bins are confident: the most likely
+    bin and its two neighbours hold at least ``facing_min_confidence`` (0.5, chosen on the validation split,
     notebook 08) of the probability; otherwise, and always with ``"regressed"``, the SVD+ rotation of the 9
     rotation channels stays as it is (the paper). Each such detection's ``extras`` hold ``facing_deg`` and
     ``facing_confidence`` of the bins, ``facing_used`` and ``R_regressed``.
@@ -446,6 +446,19 @@ class Predictor:
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
         face, face_p = (facing_from_logits(read_vectors(out["facing"][0], peaks)) if "facing" in out
                         else (None, None))
+        R_regressed = R.copy()
+        turned = np.zeros(len(peaks), dtype=bool)  # the confident cameras, laptops and mugs (class docstring)
+        if face is not None and self.facing == "classified":
+            turned = np.isin(cls, geometry.FACING_CLASS_IDS) & (face_p >= self.facing_min_confidence)
+            idx = np.flatnonzero(turned)
+            try:  # all at once
+                R[idx] = geometry.with_facing_angle(R[idx], t[idx], face[idx])
+            except ValueError:  # one is seen straight along its up axis: its facing angle is undefined
+                for k in idx:
+                    try:
+                        R[k] = geometry.with_facing_angle(R[k], t[k], face[k])
+                    except ValueError:
+                        turned[k] = False
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
         dets = []
         for k, (row, col, score) in enumerate(peaks):
@@ -453,14 +466,7 @@ class Predictor:
             extras = {"cell": (int(row), int(col))}
             if face is not None and int(cls[k]) in geometry.FACING_CLASS_IDS:
                 extras.update(facing_deg=float(face[k]), facing_confidence=float(face_p[k]),
-                              R_regressed=R[k].astype(np.float64))
-                used = self.facing == "classified" and face_p[k] >= self.facing_min_confidence
-                extras["facing_used"] = bool(used)
-                if used:
-                    try:
-                        R[k] = geometry.with_facing_angle(R[k], t[k], face[k])
-                    except ValueError:  # seen straight along its up axis: the facing angle is undefined
-                        pass
+                              R_regressed=R_regressed[k].astype(np.float64), facing_used=bool(turned[k]))
             size = 2.0 * np.abs(pts[k]).max(axis=0)  # (3,) canonical extents, NOCS convention
             pc = pts[k] @ (sk * R[k]).T + t[k]  # (P, 3) p_cam = R (s p) + t
             box = geometry.box_corners(size) @ (sk * R[k]).T + t[k]

@@ -238,10 +238,10 @@ def semantic_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def facing_bin_centres(bins: int) -> torch.Tensor:
-    """Centres (degrees) of ``bins`` equal bins of the facing angle over (-180, 180]: bin ``k`` covers
-    ``[-180 + k w, -180 + (k + 1) w)`` with ``w = 360 / bins`` (notebook 06)."""
-    if int(bins) < 2:
-        raise ValueError(f"facing bins: need at least 2, got {bins}")
+    """Centres (degrees) of ``bins`` equal bins of the facing angle over [-180, 180) (180 is -180): bin ``k``
+    covers ``[-180 + k w, -180 + (k + 1) w)`` with ``w = 360 / bins`` (notebook 06)."""
+    if int(bins) < 3:
+        raise ValueError(f"facing bins: need at least 3, got {bins}")
     w = 360.0 / int(bins)
     return -180.0 + w * (torch.arange(int(bins), dtype=torch.float32) + 0.5)
 

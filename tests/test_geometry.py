@@ -168,4 +168,12 @@ def test_with_facing_angle_turns_about_the_up_axis_only():
         assert g.is_rotation(R2) and np.allclose(R2[:, 1], R[:, 1])  # up axis unchanged
         assert abs((g.facing_angle_deg(R2, t) - a + 180) % 360 - 180) < 1e-6
         assert np.allclose(g.with_facing_angle(R, t, g.facing_angle_deg(R, t)), R)
+    Rs = np.stack([g.random_rotation(rng) for _ in range(5)])
+    ts, angles = rng.normal(size=(5, 3)) + [0, 0, 2.0], rng.uniform(-180, 180, 5)
+    batched = g.with_facing_angle(Rs, ts, angles)  # one vectorised call
+    assert np.allclose(batched, [g.with_facing_angle(R, t, a) for R, t, a in zip(Rs, ts, angles)])
+    with pytest.raises(ValueError, match="up axis"):  # seen from straight above
+        g.with_facing_angle(np.eye(3), [0.0, 2.0, 0.0], 10.0)
+    with pytest.raises(ValueError, match="disagree"):
+        g.with_facing_angle(Rs, ts[:4], angles)
     assert set(g.FACING_CLASS_IDS).isdisjoint(g.SYMMETRIC_CLASS_IDS) and len(g.FACING_CLASS_IDS) == 3

@@ -162,8 +162,8 @@ def test_facing_soft_labels_peak_at_the_nearest_bin_and_wrap_around():
     assert lab.argmax(-1).tolist() == [0, 23, 12]
     assert lab[0, 23] == pytest.approx(lab[0, 1].item(), rel=1e-5)  # -172.5 sits between bins 23 and 1
     assert lab[1, 0] > lab[1, 22]  # 179 is 6.5 degrees from bin 0 (-172.5) across the wrap, 21.5 from bin 22
-    with pytest.raises(ValueError, match="at least 2"):
-        losses.facing_bin_centres(1)
+    with pytest.raises(ValueError, match="at least 3"):
+        losses.facing_bin_centres(2)
 
 
 def test_facing_loss_prefers_the_true_angle_and_ignores_cells_without_target():
@@ -175,14 +175,22 @@ def test_facing_loss_prefers_the_true_angle_and_ignores_cells_without_target():
     noisy = good.clone()
     noisy[:, :, 0, 1] = 50 * torch.randn(24)  # a cell without target: changes nothing
     assert losses.facing_loss(noisy, target).item() == pytest.approx(losses.facing_loss(good, target).item())
-    # the weighted mean: all the weight on the -120 cell gives that cell's cross-entropy
+    # the weighted mean over the two target cells: weights 0.5 (the 40-degree cell, predicted half a turn off)
+    # and 2.0 (the -120 cell, right); the weight of the cell without target does not count
     w = torch.zeros(1, 1, 2, 3)
-    w[0, 0, 1, 2] = 1.0
+    w[0, 0, 0, 0], w[0, 0, 1, 2], w[0, 0, 0, 1] = 0.5, 2.0, 7.0
     half = good.clone()
     half[:, :, 0, 0] = bad[:, :, 0, 0]
-    lab = losses.facing_soft_labels(torch.tensor(-120.0), 24)
-    ce = -(lab * torch.log_softmax(good[0, :, 1, 2], 0)).sum()
-    assert losses.facing_loss(half, target, w).item() == pytest.approx(ce.item(), rel=1e-5)
+
+    def ce(angle, logits):
+        return -(losses.facing_soft_labels(torch.tensor(angle), 24) * torch.log_softmax(logits, 0)).sum()
+
+    expect = (0.5 * ce(40.0, bad[0, :, 0, 0]) + 2.0 * ce(-120.0, good[0, :, 1, 2])) / 2.5
+    assert losses.facing_loss(half, target, w).item() == pytest.approx(expect.item(), rel=1e-5)
+    # gradients stay finite with NaN targets in the map, and reach only the target cells
+    x = torch.randn(1, 24, 2, 3, requires_grad=True)
+    losses.facing_loss(x, target, w).backward()
+    assert torch.isfinite(x.grad).all() and (x.grad[0, :, 0, 1] == 0).all() and (x.grad[0, :, 1, 2] != 0).any()
     empty = losses.facing_loss(good.requires_grad_(True), torch.full((1, 2, 3), float("nan")))
     assert empty.item() == 0.0 and empty.requires_grad
     with pytest.raises(ValueError, match="target must be"):

@@ -129,3 +129,22 @@ def test_data_parallel_ranks_stay_in_sync(data_root, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     sums = [(tmp_path / "sync" / f"rank{r}.txt").read_text() for r in range(2)]
     assert sums[0] == sums[1] and len(sums[0].strip()) == 64
+
+
+def test_quick_pose_figures_score_the_facing_bins_at_the_true_centres():
+    from csnap_lib import losses, targets
+
+    cfg = preset("course")
+    rng = np.random.default_rng(3)
+    scene = targets.toy_scene(rng, 320, 240)  # one object of each category
+    batch = targets.stack_targets([targets.build_targets(scene, targets.random_codes(scene["shape_ids"], rng), cfg)])
+    angle = torch.nan_to_num(batch["facing"])  # (1, h, w)
+    right = torch.log(losses.facing_soft_labels(angle, cfg.net.facing_bins)).permute(0, 3, 1, 2)  # (1, 24, h, w)
+    out = {"heatmap": batch["heatmap"], "params": batch["params"], "facing": right}
+    fig = train.quick_pose_figures(out, batch, cfg)
+    assert fig["n"] >= 6 and fig["found"] == fig["n"] and fig["rot_deg"] < 0.05 * fig["n"]  # float32 rounding
+    assert fig["facing_n"] == 3 and fig["facing_deg"] < 0.5 * 3  # camera, laptop, mug: each within 0.5 deg
+    wrong = train.quick_pose_figures({**out, "facing": right.roll(12, dims=1)}, batch, cfg)  # half a turn off
+    assert wrong["facing_deg"] / wrong["facing_n"] == pytest.approx(180.0, abs=1.0)
+    plain = train.quick_pose_figures({k: v for k, v in out.items() if k != "facing"}, batch, cfg)
+    assert plain["facing_n"] == 0
