@@ -328,6 +328,20 @@ def up_and_yaw_error_deg(R_pred, R_true) -> tuple[float, float]:
     return up, 180.0 if yaw <= -180.0 else yaw
 
 
+def _facing_angle_rad(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The facing angle (radians, in [-pi, pi]) of checked arrays ``R`` (..., 3, 3) and ``t`` (..., 3)."""
+    y = R[..., :, 1] / np.linalg.norm(R[..., :, 1], axis=-1, keepdims=True)
+    n_t = np.linalg.norm(t, axis=-1, keepdims=True)
+    if np.any(n_t == 0):
+        raise ValueError("facing angle: the position t must not be zero")
+    v = -t / n_t  # towards the camera
+    v = v - np.sum(v * y, -1, keepdims=True) * y  # both within the object's horizontal plane
+    z = R[..., :, 2] - np.sum(R[..., :, 2] * y, -1, keepdims=True) * y
+    if np.any(np.linalg.norm(v, axis=-1) < 1e-9) or np.any(np.linalg.norm(z, axis=-1) < 1e-9):
+        raise ValueError("facing angle: the camera looks along the object's up axis (or +z is vertical)")
+    return np.arctan2(np.sum(np.cross(v, z) * y, -1), np.sum(v * z, -1))
+
+
 def facing_angle_deg(R, t) -> float:
     """Which way an upright object faces as seen from the camera, in degrees (notebook 08).
 
@@ -341,13 +355,7 @@ def facing_angle_deg(R, t) -> float:
     t = _as_array(t, "t", (3,))
     if R.ndim != 2 or t.ndim != 1 or not np.linalg.norm(t) > 0:
         raise ValueError("facing_angle_deg: expects one 3x3 rotation and a non-zero position (3,)")
-    y = R[:, 1] / np.linalg.norm(R[:, 1])
-    v = -t / np.linalg.norm(t)  # towards the camera
-    v, z = v - (v @ y) * y, R[:, 2] - (R[:, 2] @ y) * y  # both within the object's horizontal plane
-    if np.linalg.norm(v) < 1e-9 or np.linalg.norm(z) < 1e-9:
-        raise ValueError("facing_angle_deg: the camera looks along the object's up axis (or +z is vertical)")
-    v, z = v / np.linalg.norm(v), z / np.linalg.norm(z)
-    a = float(np.degrees(np.arctan2(np.cross(v, z) @ y, v @ z)))
+    a = float(np.degrees(_facing_angle_rad(R, t)))
     return 180.0 if a <= -180.0 else a
 
 
@@ -364,17 +372,7 @@ def with_facing_angle(R, t, angle_deg) -> np.ndarray:
     a = np.asarray(angle_deg, dtype=np.float64)
     if t.shape[:-1] != R.shape[:-2] or a.shape != R.shape[:-2]:
         raise ValueError(f"with_facing_angle: R {R.shape}, t {t.shape} and angle_deg {a.shape} disagree")
-    y = R[..., :, 1] / np.linalg.norm(R[..., :, 1], axis=-1, keepdims=True)
-    n_t = np.linalg.norm(t, axis=-1, keepdims=True)
-    if np.any(n_t == 0):
-        raise ValueError("with_facing_angle: the position t must not be zero")
-    v = -t / n_t  # towards the camera
-    v = v - np.sum(v * y, -1, keepdims=True) * y  # both within the object's horizontal plane
-    z = R[..., :, 2] - np.sum(R[..., :, 2] * y, -1, keepdims=True) * y
-    if np.any(np.linalg.norm(v, axis=-1) < 1e-9) or np.any(np.linalg.norm(z, axis=-1) < 1e-9):
-        raise ValueError("with_facing_angle: the camera looks along the object's up axis (or +z is vertical)")
-    current = np.arctan2(np.sum(np.cross(v, z) * y, -1), np.sum(v * z, -1))  # facing_angle_deg, in radians
-    d = np.radians(a) - current
+    d = np.radians(a) - _facing_angle_rad(R, t)
     c, s = np.cos(d), np.sin(d)
     turn = np.zeros(R.shape)
     turn[..., 0, 0], turn[..., 0, 2], turn[..., 1, 1], turn[..., 2, 0], turn[..., 2, 2] = c, s, 1.0, -s, c

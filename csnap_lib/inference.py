@@ -204,6 +204,8 @@ def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
     parabola). Returns ``(angles (K,) in (-180, 180], confidence (K,))``, the confidence being the probability
     of the three bins.
     """
+    from csnap_lib.losses import facing_bin_centres
+
     x = logits.detach().cpu().double().numpy() if isinstance(logits, torch.Tensor) else np.asarray(logits, np.float64)
     if x.ndim != 2 or x.shape[1] < 3:
         raise ValueError(f"facing_from_logits: expected (K, bins) with bins >= 3, got {tuple(x.shape)}")
@@ -217,8 +219,8 @@ def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
     lm, l0, lp = logp[rows, (k - 1) % bins], logp[rows, k], logp[rows, (k + 1) % bins]
     curv = lm - 2 * l0 + lp  # <= 0 at a maximum
     offset = np.where(curv < -1e-9, 0.5 * (lm - lp) / np.minimum(curv, -1e-9), 0.0)
-    w = 360.0 / bins
-    ang = -180.0 + w * (k + 0.5) + np.clip(offset, -1.0, 1.0) * w  # the bin centre (losses.facing_bin_centres)
+    centres = facing_bin_centres(bins).numpy().astype(np.float64)
+    ang = centres[k] + np.clip(offset, -1.0, 1.0) * (360.0 / bins)
     ang = np.remainder(ang + 180.0, 360.0) - 180.0
     ang = np.where(ang <= -180.0, ang + 360.0, ang)
     return ang, np.exp(lm) + np.exp(l0) + np.exp(lp)
