@@ -302,6 +302,7 @@ def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tenso
     """
     net = _net_cfg(cfg)
     terms, parts = [], {}
+    weight = targets.get("weight") if net.balance_objects else None  # the object balance, for params and facing
     if "heatmap" in outputs:
         l_heat = heatmap_loss(outputs["heatmap"], targets["heatmap"])
         terms.append(net.lambda_heat * l_heat)
@@ -313,7 +314,6 @@ def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tenso
                 raise ValueError("centersnap_loss: targets hold no 'latent_unit' (NetConfig.latent_unit = 0 means "
                                  "automatic); keep the 'latent_unit' of targets.build_targets in the batch")
             unit = float(torch.as_tensor(targets["latent_unit"]).float().mean())
-        weight = targets.get("weight") if net.balance_objects else None
         if net.balance_objects and weight is None:
             raise ValueError("centersnap_loss: NetConfig.balance_objects needs the 'weight' map of "
                              "targets.build_targets in the batch")
@@ -333,7 +333,6 @@ def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tenso
         if "facing" not in targets:
             raise ValueError("centersnap_loss: the model predicts facing bins but the batch holds no 'facing' map "
                              "(targets.build_targets / stack_targets)")
-        weight = targets.get("weight") if net.balance_objects else None
         l_face = facing_loss(outputs["facing"], targets["facing"], weight, net.facing_label_sigma_bins)
         terms.append(net.lambda_facing * l_face)
         parts["facing"] = l_face
