@@ -247,6 +247,32 @@ def svd_plus(M) -> np.ndarray:
     return U @ D @ Vt
 
 
+def up_first_rotation(M, eps: float = 1e-8) -> np.ndarray:
+    """The rotation whose up (y) axis is the direction of ``M``'s y column (batched ``(..., 3, 3)``) (notebook 06).
+
+    Then, among the rotations with that up axis, the one closest to ``M`` (largest ``trace(R^T M)``): with
+    ``z = x cross y``, ``trace(R^T M) = x . (m_x + y cross m_z) + y . m_y``, so ``x`` is ``m_x + y cross m_z``
+    made perpendicular to ``y`` and normalised. Unlike :func:`svd_plus`, which fits all three columns at once
+    and so lets errors of the x and z columns tilt the up axis, the up axis is read from its own three numbers
+    alone: the network predicts the way an object stands far better than the way it faces (notebook 08).
+    Falls back to :func:`svd_plus` where the y column or the turn is
+    degenerate (norm below ``eps``).
+    """
+    M = _as_array(M, "M", (3, 3))
+    y = M[..., :, 1]
+    ny = np.linalg.norm(y, axis=-1, keepdims=True)
+    y = y / np.maximum(ny, eps)
+    x = M[..., :, 0] + np.cross(y, M[..., :, 2])
+    x = x - np.sum(x * y, axis=-1, keepdims=True) * y
+    nx = np.linalg.norm(x, axis=-1, keepdims=True)
+    x = x / np.maximum(nx, eps)
+    R = np.stack([x, y, np.cross(x, y)], axis=-1)
+    bad = (ny[..., 0] < eps) | (nx[..., 0] < eps)
+    if np.any(bad):
+        R[bad] = svd_plus(M[bad])
+    return R
+
+
 def is_rotation(R, atol: float = 1e-6) -> bool:
     """True when ``R`` (3x3) is orthonormal with determinant +1."""
     R = np.asarray(R, dtype=np.float64)

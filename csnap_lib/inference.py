@@ -7,14 +7,16 @@ location." The primitives here do exactly that on the stride-8 maps of ``models.
 
 * :func:`extract_peaks` -- cells that equal the maximum of their 3x3 neighbourhood and exceed a threshold;
 * :func:`read_vectors` -- the 141-D vector (or any map's channels) at each peak cell;
-* :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`), translation, scale;
+* :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`, or
+  :func:`up_first_torch`), translation, scale;
 * :func:`peak_classes` -- the category from the semantic head at each peak;
 * :func:`facing_from_logits` -- the facing angle of a camera, laptop or mug from its facing bins.
 
 Paper vs. code: the official inference (``inference/inference_real.py``) runs skimage ``peak_local_max`` on a
 full-resolution heatmap (a 21x21 window, threshold 0.5, peaks sorted by distance to the image corner) and uses
 the 9 rotation numbers as they are, with no SVD. The course follows the paper: 3x3 max-pool NMS on the
-stride-8 heatmap, peaks sorted by score, SVD+ on the rotation.
+stride-8 heatmap, peaks sorted by score, SVD+ on the rotation (and, by default in :class:`Predictor`, the
+course's "up first" reading of the same 9 numbers, measured better for cameras, laptops and mugs).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 TRANSLATION_MODES = ("peak", "regressed")
 FACING_MODES = ("classified", "regressed")
+ROTATION_MODES = ("up_first", "svd")
 
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
@@ -160,11 +163,42 @@ def svd_plus_torch(M: torch.Tensor) -> torch.Tensor:
     return (U * D.unsqueeze(-2)) @ Vh  # U diag(D) V^T
 
 
-def split_params(vec) -> tuple:
+def up_first_torch(M: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """``geometry.up_first_rotation`` in torch ``(..., 3, 3)``: the up axis from the y column, then the closest turn.
+
+    Computed in float32 (float64 stays float64); falls back to :func:`svd_plus_torch` where degenerate.
+    """
+    M = torch.as_tensor(M)
+    if M.ndim < 2 or M.shape[-2:] != (3, 3):
+        raise ValueError(f"up_first_torch: expected (..., 3, 3), got {tuple(M.shape)}")
+    if M.dtype != torch.float64:
+        M = M.float()
+    if not torch.isfinite(M).all():
+        raise ValueError("up_first_torch: input contains NaN or inf")
+    y = M[..., :, 1]
+    ny = y.norm(dim=-1, keepdim=True)
+    y = y / ny.clamp_min(eps)
+    x = M[..., :, 0] + torch.linalg.cross(y, M[..., :, 2], dim=-1)
+    x = x - (x * y).sum(-1, keepdim=True) * y
+    nx = x.norm(dim=-1, keepdim=True)
+    x = x / nx.clamp_min(eps)
+    R = torch.stack([x, y, torch.linalg.cross(x, y, dim=-1)], dim=-1)
+    bad = (ny[..., 0] < eps) | (nx[..., 0] < eps)
+    if bad.any():
+        R[bad] = svd_plus_torch(M[bad])
+    return R
+
+
+def split_params(vec, rotation: str = "svd") -> tuple:
     """Split 141-D vectors ``(..., 141)`` into ``(code (..., 128), R (..., 3, 3), t (..., 3), s (...))`` (notebook 06).
 
-    ``R`` is the SVD+ projection of the 9 rotation numbers (row-major). Numpy in, numpy out; torch in, torch out.
+    ``R`` is the rotation nearest the 9 rotation numbers (row-major): ``rotation="svd"`` (default, the paper's
+    SVD+, :func:`svd_plus_torch`) or ``"up_first"`` (:func:`up_first_torch`: the up axis from its own three
+    numbers, then the closest turn about it; what :class:`Predictor` uses by default). Numpy in, numpy out;
+    torch in, torch out.
     """
+    if rotation not in ROTATION_MODES:
+        raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
     is_numpy = not isinstance(vec, torch.Tensor)
     v = torch.as_tensor(np.asarray(vec) if is_numpy else vec)
     if v.shape[-1:] != (PARAM_DIM,):
@@ -172,7 +206,8 @@ def split_params(vec) -> tuple:
     if v.dtype != torch.float64:
         v = v.float()
     code = v[..., LATENT]
-    R = svd_plus_torch(v[..., ROTATION].reshape(*v.shape[:-1], 3, 3))  # (..., 3, 3) row-major
+    M = v[..., ROTATION].reshape(*v.shape[:-1], 3, 3)  # (..., 3, 3) row-major
+    R = svd_plus_torch(M) if rotation == "svd" else up_first_torch(M)
     t = v[..., TRANSLATION]
     s = v[..., SCALE][..., 0]
     out = (code, R, t, s)
@@ -239,7 +274,7 @@ class Detection:
     """One detected object (a plain record; all arrays numpy, metres, camera frame) (notebook 08).
 
     ``class_id``/``class_name`` (NOCS ids, from the semantic head), ``score`` (heatmap peak value),
-    ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation after SVD+, ``t`` (3,)
+    ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation (``Predictor.rotation``), ``t`` (3,)
     translation (m), ``s`` metric scale (bounding-box diagonal, m), ``code`` (128,) shape code,
     ``points_canon`` (P, 3) decoded canonical points, ``points_cam`` (P, 3) the same in the camera frame,
     ``size`` (3,) canonical box extents ``2 max |p|`` (the NOCS convention), ``box_cam`` (8, 3) box corners in
@@ -338,26 +373,38 @@ class Predictor:
     projection of ``t`` (``targets``, scale mode), and a convolutional network localises a peak better than
     it regresses an absolute position in metres (measured on the validation split in notebook 08).
 
+    ``rotation``: how the 9 rotation numbers become a rotation. ``"svd"`` is the paper's SVD+ (the nearest
+    rotation); ``"up_first"`` (default) takes the up axis from the y column alone and then the closest turn about
+    it (:func:`up_first_torch`). Measured on the validation split (notebook 08): the direction of the y column is
+    off by a median of 1.2-1.8 degrees for every class, while the x and z columns of a camera, laptop or mug
+    carry the errors of its turn (13-74 degrees; shorter than 1 where the network hedges between ways the
+    object could face). SVD+ fits all three columns at once and spreads those errors into the up axis (median
+    4.6-6.2 degrees off for those classes); ``"up_first"`` keeps the y column's 1.2-1.9. Bottles, bowls and
+    cans are unchanged (their rotation target has no turn about the up axis).
+
     ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
     turns the regressed rotation about its own up axis until the object faces the way the facing bins say
     (:func:`facing_from_logits`, ``geometry.with_facing_angle``), when the bins are confident: the most likely
     bin and its two neighbours hold at least ``facing_min_confidence`` (0.5, chosen on the validation split,
-    notebook 08) of the probability; otherwise, and always with ``"regressed"``, the SVD+ rotation of the 9
-    rotation channels stays as it is (the paper). Each such detection's ``extras`` hold ``facing_deg`` and
-    ``facing_confidence`` of the bins, ``facing_used`` and ``R_regressed``.
+    notebook 08) of the probability; otherwise, and always with ``"regressed"``, the rotation read from the 9
+    rotation channels stays as it is (the paper, with ``rotation="svd"``). Each such detection's ``extras``
+    hold ``facing_deg`` and ``facing_confidence`` of the bins, ``facing_used`` and ``R_regressed``.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
-                 translation: str = "peak", facing: str = "classified", facing_min_confidence: float = 0.5):
+                 translation: str = "peak", facing: str = "classified", facing_min_confidence: float = 0.5,
+                 rotation: str = "up_first"):
         from csnap_lib.models.centersnap import default_device, inference_model
 
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
         if facing not in FACING_MODES:
             raise ValueError(f"facing must be one of {FACING_MODES}, got {facing!r}")
+        if rotation not in ROTATION_MODES:
+            raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
         if not 0.0 <= float(facing_min_confidence) <= 1.0:
             raise ValueError(f"facing_min_confidence must be in [0, 1], got {facing_min_confidence}")
-        self.translation, self.facing = translation, facing
+        self.translation, self.facing, self.rotation = translation, facing, rotation
         self.facing_min_confidence = float(facing_min_confidence)
 
         self.device = torch.device(device) if device is not None else default_device()
@@ -436,7 +483,7 @@ class Predictor:
         if not peaks:
             return []
         vec = read_vectors(out["params"][0], peaks)  # (K, 141)
-        code, R, t, s = split_params(vec)
+        code, R, t, s = split_params(vec, rotation=self.rotation)
         stride = self.cfg.net.output_stride
         pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride)  # (K, 2) peak cell centres
         if self.translation == "peak":

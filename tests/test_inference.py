@@ -19,7 +19,8 @@ SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 
 
 def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak", class_id=4,
-                       facing=None, facing_mode="classified", min_confidence=0.5):
+                       facing=None, facing_mode="classified", min_confidence=0.5, rotation_bias=None,
+                       rotation="up_first"):
     """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``; with
     ``facing`` (degrees) the facing bins say that angle."""
     model = CenterSnap(CFG)
@@ -27,7 +28,8 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation=
         for head in (model.heatmap_head, model.params_head, model.semantic_head):
             head.predictor.weight.zero_()
             head.predictor.bias.zero_()
-        model.params_head.predictor.bias[ROTATION] = torch.eye(3).reshape(9) * 2.0  # SVD+ -> identity
+        model.params_head.predictor.bias[ROTATION] = (torch.eye(3).reshape(9) * 2.0 if rotation_bias is None
+                                                      else torch.as_tensor(rotation_bias).float().reshape(9))
         model.params_head.predictor.bias[TRANSLATION] = torch.tensor(t)
         model.params_head.predictor.bias[SCALE] = s
         model.semantic_head.predictor.bias[class_id] = 5.0  # "can" everywhere by default
@@ -35,7 +37,8 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation=
             labels = losses.facing_soft_labels(torch.tensor([float(facing)]), CFG.net.facing_bins)[0]
             model.params_head.predictor.bias[PARAM_DIM:] = torch.log(labels + 1e-6)
     pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation,
-                               facing=facing_mode, facing_min_confidence=min_confidence)
+                               facing=facing_mode, facing_min_confidence=min_confidence,
+                               rotation=rotation)
     if peak_cell is not None:
         original = pred.maps
 
@@ -160,6 +163,22 @@ def test_translation_mode_is_checked():
     model = CenterSnap(CFG)
     with pytest.raises(ValueError, match="translation must be one of"):
         inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation="ray")
+
+
+def test_the_up_first_rotation_keeps_the_up_axis_the_y_column_gives():
+    rgb, depth, K = *_rgbd(), geometry.intrinsics(160, 120)
+    R0 = geometry.rot_x(0.4) @ geometry.rot_z(-0.3)  # a laptop leaning back and to the side
+    M = R0.copy()  # the y column right, the x and z columns 20 degrees off about the object's x axis
+    M[:, [0, 2]] = (R0 @ geometry.rot_x(0.35))[:, [0, 2]]
+    kw = dict(peak_cell=(7, 9), class_id=5, rotation_bias=M, facing_mode="regressed")
+    up = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw))[0]
+    svd = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, rotation="svd"))[0]
+    assert geometry.is_rotation(up.R, atol=1e-5) and geometry.is_rotation(svd.R, atol=1e-5)
+    assert geometry.rotation_error_deg(up.R, R0, symmetric=True) < 0.1  # the up axis is exactly R0's
+    assert geometry.rotation_error_deg(svd.R, R0, symmetric=True) > 5.0  # SVD+ tilts it
+    assert geometry.rotation_error_deg(svd.R, geometry.svd_plus(M)) < 1.0  # (the maps may be bf16)
+    with pytest.raises(ValueError, match="rotation must be one of"):
+        inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, rotation="nearest")
 
 
 def test_the_facing_bins_turn_a_camera_about_its_up_axis():

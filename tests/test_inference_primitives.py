@@ -78,6 +78,34 @@ def test_svd_plus_returns_the_nearest_rotation():
     np.testing.assert_allclose(inference.svd_plus_torch(torch.from_numpy(rots)).numpy(), rots, atol=1e-10)
 
 
+def test_up_first_keeps_the_y_column_and_takes_the_best_turn_about_it():
+    rng = np.random.default_rng(5)
+    M = rng.normal(size=(32, 3, 3))
+    R = geometry.up_first_rotation(M)
+    for Mk, Rk in zip(M, R):
+        assert geometry.is_rotation(Rk, atol=1e-9)
+        np.testing.assert_allclose(Rk[:, 1], Mk[:, 1] / np.linalg.norm(Mk[:, 1]), atol=1e-12)  # up from y alone
+        # brute force over the turns about that up axis: none fits M better (trace of R^T M)
+        turns = [Rk @ geometry.rot_y(a) for a in np.linspace(-np.pi, np.pi, 721)]
+        assert np.trace(Rk.T @ Mk) >= max(np.trace(T.T @ Mk) for T in turns) - 1e-9
+    np.testing.assert_allclose(inference.up_first_torch(torch.from_numpy(M)).numpy(), R, atol=1e-10)  # torch twin
+    np.testing.assert_allclose(inference.up_first_torch(torch.from_numpy(M).float()).numpy(), R, atol=1e-5)
+    rots = np.stack([geometry.random_rotation(rng) for _ in range(5)])
+    np.testing.assert_allclose(geometry.up_first_rotation(rots), rots, atol=1e-12)  # a rotation stays itself
+    # a hedge between facing towards and away from the camera: x and z columns average to zero, y survives
+    R0 = geometry.rot_x(0.3) @ geometry.rot_z(0.2)
+    hedge = 0.5 * (R0 + R0 @ geometry.rot_y(np.pi)) + 0.01 * rng.normal(size=(3, 3))
+    assert geometry.rotation_error_deg(geometry.up_first_rotation(hedge), R0, symmetric=True) < 1.5
+    degenerate = np.zeros((2, 3, 3))
+    degenerate[1] = np.diag([1.0, 0.0, 1.0])  # no y column: falls back to SVD+
+    out = geometry.up_first_rotation(degenerate)
+    assert all(geometry.is_rotation(r) for r in out)
+    np.testing.assert_allclose(out, geometry.svd_plus(degenerate), atol=1e-12)
+    np.testing.assert_allclose(inference.up_first_torch(torch.from_numpy(degenerate)).numpy(), out, atol=1e-12)
+    with pytest.raises(ValueError, match="NaN"):
+        inference.up_first_torch(torch.full((3, 3), float("nan")))
+
+
 def test_read_vectors_and_split_params():
     rng = np.random.default_rng(3)
     maps = rng.normal(size=(targets.PARAM_DIM, 5, 7)).astype(np.float32)
@@ -96,6 +124,11 @@ def test_read_vectors_and_split_params():
         inference.read_vectors(maps, [(5, 0, 1.0)])
     with pytest.raises(ValueError, match="141"):
         inference.split_params(vec[:, :140])
+    _, R_up, t_up, _ = inference.split_params(vec, rotation="up_first")
+    np.testing.assert_allclose(R_up, geometry.up_first_rotation(vec[:, 128:137].reshape(2, 3, 3)), atol=1e-5)
+    np.testing.assert_array_equal(t_up, t)
+    with pytest.raises(ValueError, match="rotation must be one of"):
+        inference.split_params(vec, rotation="gram")
 
 
 def test_peak_classes():
