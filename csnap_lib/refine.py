@@ -494,7 +494,7 @@ YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
                              if c not in geometry.SYMMETRIC_CLASS_IDS)
 
 
-def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 3,
+def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 5,
                margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
                **kwargs) -> RefineResult:
     """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 09).
@@ -514,7 +514,10 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     0.3 -> 5.8, laptop 16.2 -> 26.4, mug 5.7 -> 11.5). In an earlier version (turns about the refined pose)
     the free-space term and the margin changed little (no free-space term: 47.5 and 56.1; margin 0.97 / 0.93 /
     0.9: 56.5 / 56.7 / 56.8 on 10deg10cm); the margin 0.9 keeps the true pose of a mug, whose 15-degree turns
-    explain a small image almost equally well, from being turned away.
+    explain a small image almost equally well, from being turned away. With the present network and
+    ``Predictor(rotation="up_first")`` (validation, direct 5deg5cm 46.9, 10deg10cm 57.0), refined 5deg5cm /
+    10deg10cm / seconds for the 200 scenes: 3 candidates 53.6 / 65.7 / 94, 5 (default) 54.8 / 68.1 / 136, 8 54.4 /
+    68.8 / 183; 36 turns with 3 candidates 54.7 / 65.6; ``max_rotation_deg=4`` with 3 candidates 51.6 / 67.6.
     """
     if int(n_hypotheses) < 1 or int(candidates) < 0:
         raise ValueError(f"yaw_search: n_hypotheses must be >= 1 and candidates >= 0, got {n_hypotheses}, "
