@@ -124,7 +124,8 @@ def bench_network(repeat: int = 30) -> dict:
 
         def reconstruct(ae=ae):  # as Predictor.decode: peaks, vectors, the peak's ray, facing, decoding, posing
             peaks = inference.extract_peaks(heat, 0.3)
-            code, R, t, s = inference.split_params(torch.from_numpy(inference.read_vectors(params, peaks)))
+            code, R, t, s = inference.split_params(torch.from_numpy(inference.read_vectors(params, peaks)),
+                                                   rotation="up_first")  # Predictor's default
             uv = inference.cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks]) + 8 * inference.subcell_offsets(
                 heat, peaks)[:, ::-1]
             t = torch.from_numpy(np.c_[uv, np.ones(len(peaks))] @ np.linalg.inv(K).T).float() * t[:, 2:3]
