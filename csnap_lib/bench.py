@@ -73,10 +73,10 @@ def bench_network(repeat: int = 30) -> dict:
     bf16, fp32 otherwise; CUDA when present); ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
     fp32 weights) under bf16 autocast; ``..._min`` the fastest call (on
     a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``: peak
-    extraction on a 640x480 output, reading 6 vectors, SVD+, the centre on the sub-cell peak's ray, the facing
-    bins read and applied (to all 6, the most work), decoding 6 shape codes with the course's decoder
-    (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the paper's 2048) and moving the points
-    into the camera frame, the steps of ``inference.Predictor.decode``.
+    extraction on a 640x480 output, reading 6 vectors, the rotation read up first (``Predictor``'s default), the
+    centre on the sub-cell peak's ray, the facing bins read and applied (to all 6, the most work), decoding 6
+    shape codes with the course's decoder (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the
+    paper's 2048) and moving the points into the camera frame, the steps of ``inference.Predictor.decode``.
     """
     import numpy as np
     import torch

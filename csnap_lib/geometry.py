@@ -247,7 +247,7 @@ def svd_plus(M) -> np.ndarray:
     return U @ D @ Vt
 
 
-def up_first_rotation(M, eps: float = 1e-8) -> np.ndarray:
+def up_first_rotation(M, eps: float = 1e-6) -> np.ndarray:
     """The rotation whose up (y) axis is the direction of ``M``'s y column (batched ``(..., 3, 3)``) (notebook 06).
 
     Then, among the rotations with that up axis, the one closest to ``M`` (largest ``trace(R^T M)``): with
@@ -255,19 +255,25 @@ def up_first_rotation(M, eps: float = 1e-8) -> np.ndarray:
     made perpendicular to ``y`` and normalised. Unlike :func:`svd_plus`, which fits all three columns at once
     and so lets errors of the x and z columns tilt the up axis, the up axis is read from its own three numbers
     alone: the network predicts the way an object stands far better than the way it faces (notebook 08).
-    Falls back to :func:`svd_plus` where the y column or the turn is
-    degenerate (norm below ``eps``).
+    Degenerate cases, relative to the size of ``M`` (``eps``): where ``m_x + y cross m_z`` has no part
+    perpendicular to ``y``, every turn about the up axis fits equally well and one is picked (the up axis is
+    kept); only a matrix without a y column falls back to :func:`svd_plus`. The axes are orthonormalised once
+    more at the end, so the result is a rotation to rounding also in float32.
     """
     M = _as_array(M, "M", (3, 3))
+    size = np.linalg.norm(M, axis=(-2, -1))[..., None]  # (..., 1)
     y = M[..., :, 1]
     ny = np.linalg.norm(y, axis=-1, keepdims=True)
-    y = y / np.maximum(ny, eps)
+    y = y / np.where(ny > 0, ny, 1.0)
     x = M[..., :, 0] + np.cross(y, M[..., :, 2])
     x = x - np.sum(x * y, axis=-1, keepdims=True) * y
     nx = np.linalg.norm(x, axis=-1, keepdims=True)
-    x = x / np.maximum(nx, eps)
-    R = np.stack([x, y, np.cross(x, y)], axis=-1)
-    bad = (ny[..., 0] < eps) | (nx[..., 0] < eps)
+    spare = np.eye(3)[np.argmin(np.abs(y), axis=-1)]  # the basis axis least aligned with y
+    x = np.where(nx > eps * size, x, np.cross(y, spare))  # any turn fits: one perpendicular to y
+    z = np.cross(x, y)
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True).clip(1e-300)
+    R = np.stack([np.cross(y, z), y, z], axis=-1)
+    bad = (ny[..., 0] <= eps * size[..., 0]) | (size[..., 0] == 0)
     if np.any(bad):
         R[bad] = svd_plus(M[bad])
     return R

@@ -163,10 +163,11 @@ def svd_plus_torch(M: torch.Tensor) -> torch.Tensor:
     return (U * D.unsqueeze(-2)) @ Vh  # U diag(D) V^T
 
 
-def up_first_torch(M: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+def up_first_torch(M: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """``geometry.up_first_rotation`` in torch ``(..., 3, 3)``: the up axis from the y column, then the closest turn.
 
-    Computed in float32 (float64 stays float64); falls back to :func:`svd_plus_torch` where degenerate.
+    Computed in float32 (float64 stays float64); degenerate cases as there (a matrix without a y column falls
+    back to :func:`svd_plus_torch`).
     """
     M = torch.as_tensor(M)
     if M.ndim < 2 or M.shape[-2:] != (3, 3):
@@ -175,15 +176,19 @@ def up_first_torch(M: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
         M = M.float()
     if not torch.isfinite(M).all():
         raise ValueError("up_first_torch: input contains NaN or inf")
+    size = torch.linalg.matrix_norm(M)[..., None]  # (..., 1) Frobenius
     y = M[..., :, 1]
     ny = y.norm(dim=-1, keepdim=True)
-    y = y / ny.clamp_min(eps)
+    y = y / torch.where(ny > 0, ny, torch.ones_like(ny))
     x = M[..., :, 0] + torch.linalg.cross(y, M[..., :, 2], dim=-1)
     x = x - (x * y).sum(-1, keepdim=True) * y
     nx = x.norm(dim=-1, keepdim=True)
-    x = x / nx.clamp_min(eps)
-    R = torch.stack([x, y, torch.linalg.cross(x, y, dim=-1)], dim=-1)
-    bad = (ny[..., 0] < eps) | (nx[..., 0] < eps)
+    spare = torch.eye(3, dtype=M.dtype, device=M.device)[y.abs().argmin(dim=-1)]  # least aligned with y
+    x = torch.where(nx > eps * size, x, torch.linalg.cross(y, spare, dim=-1))  # any turn fits: one perpendicular
+    z = torch.linalg.cross(x, y, dim=-1)
+    z = z / z.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    R = torch.stack([torch.linalg.cross(y, z, dim=-1), y, z], dim=-1)
+    bad = (ny[..., 0] <= eps * size[..., 0]) | (size[..., 0] == 0)
     if bad.any():
         R[bad] = svd_plus_torch(M[bad])
     return R
@@ -262,11 +267,10 @@ def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---- full prediction ---------------------------------------------------------------------------------
-# ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score,
-# rotation (SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
+# ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score, rotation
+# (read up first, or SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
 # auto-encoder; the points put in the camera frame (p_cam = R (s p) + t); the object's 3D box and size from the
 # decoded points and the scale.
-
 
 
 @dataclass
@@ -274,11 +278,12 @@ class Detection:
     """One detected object (a plain record; all arrays numpy, metres, camera frame) (notebook 08).
 
     ``class_id``/``class_name`` (NOCS ids, from the semantic head), ``score`` (heatmap peak value),
-    ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation (``Predictor.rotation``), ``t`` (3,)
-    translation (m), ``s`` metric scale (bounding-box diagonal, m), ``code`` (128,) shape code,
-    ``points_canon`` (P, 3) decoded canonical points, ``points_cam`` (P, 3) the same in the camera frame,
-    ``size`` (3,) canonical box extents ``2 max |p|`` (the NOCS convention), ``box_cam`` (8, 3) box corners in
-    the camera frame. ``sRT`` is the 4x4 ``[[s R, t], [0, 1]]`` the NOCS evaluation expects.
+    ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation (read as
+    ``Predictor.rotation`` says), ``t`` (3,) translation (m), ``s`` metric scale (bounding-box diagonal, m),
+    ``code`` (128,) shape code, ``points_canon`` (P, 3) decoded canonical points, ``points_cam`` (P, 3) the same
+    in the camera frame, ``size`` (3,) canonical box extents ``2 max |p|`` (the NOCS convention), ``box_cam``
+    (8, 3) box corners in the camera frame. ``sRT`` is the 4x4 ``[[s R, t], [0, 1]]`` the NOCS evaluation
+    expects.
     """
 
     class_id: int
@@ -375,11 +380,12 @@ class Predictor:
 
     ``rotation``: how the 9 rotation numbers become a rotation. ``"svd"`` is the paper's SVD+ (the nearest
     rotation); ``"up_first"`` (default) takes the up axis from the y column alone and then the closest turn about
-    it (:func:`up_first_torch`). Measured on the validation split (notebook 08): the direction of the y column is
-    off by a median of 1.2-1.8 degrees for every class, while the x and z columns of a camera, laptop or mug
-    carry the errors of its turn (13-74 degrees; shorter than 1 where the network hedges between ways the
-    object could face). SVD+ fits all three columns at once and spreads those errors into the up axis (median
-    4.6-6.2 degrees off for those classes); ``"up_first"`` keeps the y column's 1.2-1.9. Bottles, bowls and
+    it (:func:`up_first_torch`). Measured on 150-200 validation scenes with the course network: the direction
+    of the y column is off by a median of 1.2-1.9 degrees for every class, while the x and z columns of a
+    camera, laptop or mug carry the errors of its turn (13-74 degrees; shorter than 1 where the network hedges
+    between ways the object could face). SVD+ fits all three columns at once and spreads those errors into the
+    up axis (median 4.6-6.2 degrees off for those classes); ``"up_first"`` keeps the y column's direction
+    (notebook 08 shows both on test scenes). Bottles, bowls and
     cans are unchanged (their rotation target has no turn about the up axis).
 
     ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
@@ -472,7 +478,7 @@ class Predictor:
 
     @torch.no_grad()
     def decode(self, out: dict, scale_back=(1.0, 1.0), K=None) -> list:
-        """Output maps -> detections: peaks, vectors, SVD+, classes, decoded and posed shapes.
+        """Output maps -> detections: peaks, vectors, rotations (``self.rotation``), classes, decoded and posed shapes.
 
         ``K``: the intrinsics at the network's resolution (default: the training camera's), used by the
         ``"peak"`` translation.

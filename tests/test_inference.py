@@ -168,8 +168,9 @@ def test_translation_mode_is_checked():
 def test_the_up_first_rotation_keeps_the_up_axis_the_y_column_gives():
     rgb, depth, K = *_rgbd(), geometry.intrinsics(160, 120)
     R0 = geometry.rot_x(0.4) @ geometry.rot_z(-0.3)  # a laptop leaning back and to the side
-    M = R0.copy()  # the y column right, the x and z columns 20 degrees off about the object's x axis
-    M[:, [0, 2]] = (R0 @ geometry.rot_x(0.35))[:, [0, 2]]
+    M = R0.copy()  # the y column right, the x and z columns each tilted 20 degrees towards the y axis
+    M[:, 0] = (R0 @ geometry.rot_z(0.35))[:, 0]
+    M[:, 2] = (R0 @ geometry.rot_x(-0.35))[:, 2]
     kw = dict(peak_cell=(7, 9), class_id=5, rotation_bias=M, facing_mode="regressed")
     up = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw))[0]
     svd = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, rotation="svd"))[0]
@@ -177,6 +178,7 @@ def test_the_up_first_rotation_keeps_the_up_axis_the_y_column_gives():
     assert geometry.rotation_error_deg(up.R, R0, symmetric=True) < 0.1  # the up axis is exactly R0's
     assert geometry.rotation_error_deg(svd.R, R0, symmetric=True) > 5.0  # SVD+ tilts it
     assert geometry.rotation_error_deg(svd.R, geometry.svd_plus(M)) < 1.0  # (the maps may be bf16)
+    assert inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG).rotation == "up_first"  # default
     with pytest.raises(ValueError, match="rotation must be one of"):
         inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, rotation="nearest")
 

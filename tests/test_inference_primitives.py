@@ -104,6 +104,26 @@ def test_up_first_keeps_the_y_column_and_takes_the_best_turn_about_it():
     np.testing.assert_allclose(inference.up_first_torch(torch.from_numpy(degenerate)).numpy(), out, atol=1e-12)
     with pytest.raises(ValueError, match="NaN"):
         inference.up_first_torch(torch.full((3, 3), float("nan")))
+    with pytest.raises(ValueError):
+        geometry.up_first_rotation(np.full((3, 3), np.nan))
+    # no turn to read (the x target lies along y): any turn fits equally, the up axis is kept
+    y = np.array([0.6, 0.8, 0.0])
+    flat = np.zeros((3, 3))
+    flat[:, 1], flat[:, 0] = y, 2 * y
+    for R_flat in (geometry.up_first_rotation(flat), inference.up_first_torch(torch.from_numpy(flat)).numpy(),
+                   inference.up_first_torch(torch.from_numpy(flat).float()).double().numpy()):
+        assert geometry.is_rotation(R_flat, atol=1e-6) and np.allclose(R_flat[:, 1], y, atol=1e-6)
+    # nearly degenerate in float32: still a rotation with the y column's direction
+    near = flat.copy()
+    near[:, 0] += 1e-6 * rng.normal(size=3)
+    R_near = inference.up_first_torch(torch.from_numpy(near).float()).double().numpy()
+    assert geometry.is_rotation(R_near, atol=1e-5) and np.allclose(R_near[:, 1], y, atol=1e-6)
+    # any leading batch shape, float32 and float64 alike
+    B = rng.normal(size=(2, 4, 3, 3))
+    R_b = geometry.up_first_rotation(B)
+    assert R_b.shape == B.shape
+    np.testing.assert_allclose(R_b[1, 2], geometry.up_first_rotation(B[1, 2]), atol=1e-12)
+    np.testing.assert_allclose(inference.up_first_torch(torch.from_numpy(B).float()).numpy(), R_b, atol=1e-5)
 
 
 def test_read_vectors_and_split_params():
