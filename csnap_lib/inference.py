@@ -10,7 +10,8 @@ location." The primitives here do exactly that on the stride-8 maps of ``models.
 * :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`, or
   :func:`up_first_torch`), translation, scale;
 * :func:`peak_classes` -- the category from the semantic head at each peak;
-* :func:`facing_from_logits` -- the facing angle of a camera, laptop or mug from its facing bins.
+* :func:`facing_from_logits` -- the facing angle of a camera, laptop or mug from its facing bins;
+* :func:`combine_facing` -- that angle and the regressed rotation's own, combined.
 
 Paper vs. code: the official inference (``inference/inference_real.py``) runs skimage ``peak_local_max`` on a
 full-resolution heatmap (a 21x21 window, threshold 0.5, peaks sorted by distance to the image corner) and uses
@@ -32,8 +33,31 @@ import torch.nn.functional as F
 from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 TRANSLATION_MODES = ("peak", "regressed")
-FACING_MODES = ("classified", "regressed")
+FACING_MODES = ("combined", "classified", "regressed")
 ROTATION_MODES = ("up_first", "svd")
+
+
+def combine_facing(bins_deg, confidence, regressed_deg, min_confidence: float = 0.5,
+                   agree_deg: float = 45.0) -> tuple[np.ndarray, np.ndarray]:
+    """One facing angle from the facing bins and from the regressed rotation (degrees, ``(K,)`` each) (notebook 08).
+
+    Where the two agree within ``agree_deg`` their circular mean (two estimates with partly independent errors);
+    otherwise the bins' angle where they are confident (``confidence >= min_confidence``), else nothing to change.
+    Returns ``(angles (K,) in (-180, 180], use (K,) bool)``; ``angles`` is NaN where ``use`` is False. NaN inputs count as
+    unknown (a NaN regressed angle leaves the bins' rule).
+    """
+    a_bin = np.asarray(bins_deg, dtype=np.float64).reshape(-1)
+    conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    a_reg = np.asarray(regressed_deg, dtype=np.float64).reshape(-1)
+    if not (len(a_bin) == len(conf) == len(a_reg)):
+        raise ValueError(f"combine_facing: lengths differ ({len(a_bin)}, {len(conf)}, {len(a_reg)})")
+    diff = (a_reg - a_bin + 180.0) % 360.0 - 180.0
+    agree = np.isfinite(diff) & (np.abs(diff) <= float(agree_deg))
+    confident = np.isfinite(a_bin) & (conf >= float(min_confidence))
+    out = np.where(agree, a_bin + 0.5 * np.nan_to_num(diff), np.where(confident, a_bin, np.nan))
+    out = (out + 180.0) % 360.0 - 180.0
+    out = np.where(out <= -180.0, out + 360.0, out)  # in (-180, 180], as geometry.facing_angle_deg
+    return out, agree | confident
 
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
@@ -388,17 +412,23 @@ class Predictor:
     (notebook 08 shows both on test scenes). Bottles, bowls and
     cans are unchanged (their rotation target has no turn about the up axis).
 
-    ``facing``: for a camera, laptop or mug, ``"classified"`` (default, when the network has facing bins)
-    turns the regressed rotation about its own up axis until the object faces the way the facing bins say
-    (:func:`facing_from_logits`, ``geometry.with_facing_angle``), when the bins are confident: the most likely
-    bin and its two neighbours hold at least ``facing_min_confidence`` (0.5, chosen on the validation split,
-    notebook 08) of the probability; otherwise, and always with ``"regressed"``, the rotation read from the 9
-    rotation channels stays as it is (the paper, with ``rotation="svd"``). Each such detection's ``extras``
-    hold ``facing_deg`` and ``facing_confidence`` of the bins, ``facing_used`` and ``R_regressed``.
+    ``facing``: for a camera, laptop or mug (when the network has facing bins), the regressed rotation may be
+    turned about its own up axis (``geometry.with_facing_angle``) to a facing angle from the facing bins
+    (:func:`facing_from_logits`). ``"classified"``: to the bins' angle when they are confident, i.e. the most
+    likely bin and its two neighbours hold at least ``facing_min_confidence`` (0.5, chosen on the validation
+    split, notebook 08) of the probability. ``"combined"`` (default): where the bins' angle and the regressed
+    rotation's own facing angle agree within 45 degrees, to their circular mean (two estimates with partly
+    independent errors), otherwise as ``"classified"`` (:func:`combine_facing`). Measured on 200 validation
+    scenes, direct, ``"classified"`` -> ``"combined"``: 5deg5cm 46.9 -> 49.1, 10deg10cm 57.0 -> 60.5 (laptops
+    38.2 -> 55.5, mugs 6.6 -> 10.0), IOU50 69.1 both; after refinement no change (68.1 / 68.0); agreement
+    windows of 20 / 30 / 45 / 60 / 90 degrees gave 10deg10cm 58.5 / 59.7 / 60.5 / 60.3 / 60.4. Otherwise, and
+    always with ``"regressed"``, the rotation read from the 9 rotation channels stays as it is (the paper, with
+    ``rotation="svd"``). Each such detection's ``extras`` hold ``facing_deg`` and ``facing_confidence`` of the
+    bins, ``facing_used`` (turned or not) and ``R_regressed``.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
-                 translation: str = "peak", facing: str = "classified", facing_min_confidence: float = 0.5,
+                 translation: str = "peak", facing: str = "combined", facing_min_confidence: float = 0.5,
                  rotation: str = "up_first"):
         from csnap_lib.models.centersnap import default_device, inference_model
 
@@ -503,15 +533,25 @@ class Predictor:
                         else (None, None))
         R_regressed = R.copy()
         turned = np.zeros(len(peaks), dtype=bool)  # the confident cameras, laptops and mugs (class docstring)
-        if face is not None and self.facing == "classified":
+        if face is not None and self.facing != "regressed":
+            target = face.astype(np.float64)
             turned = np.isin(cls, geometry.FACING_CLASS_IDS) & (face_p >= self.facing_min_confidence)
+            if self.facing == "combined":
+                own = np.full(len(peaks), np.nan)  # the facing angle of the regressed rotation
+                for k in np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS)):
+                    try:
+                        own[k] = geometry.facing_angle_deg(R[k], t[k])
+                    except ValueError:  # seen along its up axis: no facing angle
+                        pass
+                target, use = combine_facing(face, face_p, own, self.facing_min_confidence)
+                turned = np.isin(cls, geometry.FACING_CLASS_IDS) & use
             idx = np.flatnonzero(turned)
             try:  # all at once
-                R[idx] = geometry.with_facing_angle(R[idx], t[idx], face[idx])
+                R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
             except ValueError:  # one is seen straight along its up axis: its facing angle is undefined
                 for k in idx:
                     try:
-                        R[k] = geometry.with_facing_angle(R[k], t[k], face[k])
+                        R[k] = geometry.with_facing_angle(R[k], t[k], target[k])
                     except ValueError:
                         turned[k] = False
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)

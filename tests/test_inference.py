@@ -183,6 +183,20 @@ def test_the_up_first_rotation_keeps_the_up_axis_the_y_column_gives():
         inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, rotation="nearest")
 
 
+def test_combined_facing_averages_the_bins_and_the_regressed_rotation():
+    rgb, depth, K = *_rgbd(), geometry.intrinsics(160, 120)
+    probe = inference.predict(rgb, depth, K, predictor=_planted_predictor(peak_cell=(7, 9), class_id=3,
+                                                                          facing=0.0, facing_mode="regressed"))[0]
+    own = geometry.facing_angle_deg(probe.R, probe.t)  # the regressed (identity) rotation's facing angle
+    kw = dict(peak_cell=(7, 9), class_id=3, facing_mode="combined")
+    near = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, facing=own + 30.0))[0]
+    assert abs((geometry.facing_angle_deg(near.R, near.t) - (own + 15.0) + 180) % 360 - 180) < 1.0  # the mean
+    assert near.extras["facing_used"] and geometry.rotation_error_deg(near.R, np.eye(3), symmetric=True) < 0.5
+    far = inference.predict(rgb, depth, K, predictor=_planted_predictor(**kw, facing=own + 120.0))[0]
+    assert abs((geometry.facing_angle_deg(far.R, far.t) - (own + 120.0) + 180) % 360 - 180) < 1.0  # the bins
+    assert inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG).facing == "combined"  # default
+
+
 def test_the_facing_bins_turn_a_camera_about_its_up_axis():
     rgb, depth, K = *_rgbd(), geometry.intrinsics(160, 120)
     kw = dict(peak_cell=(7, 9), class_id=3, facing=-100.0)  # a camera, its front turned 100 degrees

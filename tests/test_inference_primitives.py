@@ -206,3 +206,20 @@ def test_facing_from_logits_recovers_angles_between_bin_centres():
     assert inference.facing_from_logits(torch.zeros(0, 24))[0].shape == (0,)
     with pytest.raises(ValueError, match="bins"):
         inference.facing_from_logits(torch.zeros(3))
+
+
+def test_combine_facing_averages_agreeing_angles_and_falls_back_to_the_confident_bins():
+    bins = np.array([10.0, 170.0, 0.0, 0.0, 90.0, 0.0])
+    conf = np.array([0.2, 0.2, 0.9, 0.2, 0.2, 0.9])
+    reg = np.array([30.0, -170.0, 100.0, 100.0, np.nan, np.nan])
+    a, use = inference.combine_facing(bins, conf, reg, min_confidence=0.5, agree_deg=45.0)
+    np.testing.assert_allclose(a[:2], [20.0, 180.0], atol=1e-9)  # circular means (the second wraps round)
+    assert a[2] == 0.0 and use[2]  # disagree, bins confident: the bins
+    assert np.isnan(a[3]) and not use[3]  # disagree, bins unsure: nothing to change
+    assert np.isnan(a[4]) and not use[4]  # no regressed angle, bins unsure
+    assert a[5] == 0.0 and use[5]
+    assert use[:2].all()
+    a_wide, _ = inference.combine_facing(bins, conf, reg, agree_deg=120.0)
+    assert abs(a_wide[2] - 50.0) < 1e-9  # within a 120-degree window the 100-degree gap is averaged too
+    with pytest.raises(ValueError, match="lengths"):
+        inference.combine_facing(bins, conf, reg[:3])
