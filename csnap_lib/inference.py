@@ -43,8 +43,8 @@ def combine_facing(bins_deg, confidence, regressed_deg, min_confidence: float = 
 
     Where the two agree within ``agree_deg`` their circular mean (two estimates with partly independent errors);
     otherwise the bins' angle where they are confident (``confidence >= min_confidence``), else nothing to change.
-    Returns ``(angles (K,) in (-180, 180], use (K,) bool)``; ``angles`` is NaN where ``use`` is False. NaN inputs count as
-    unknown (a NaN regressed angle leaves the bins' rule).
+    Returns ``(angles (K,) in (-180, 180], use (K,) bool)``; ``angles`` is NaN where ``use`` is False. NaN
+    inputs count as unknown (a NaN regressed angle leaves the bins' rule).
     """
     a_bin = np.asarray(bins_deg, dtype=np.float64).reshape(-1)
     conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
