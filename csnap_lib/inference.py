@@ -165,6 +165,18 @@ def read_vectors(maps, peaks) -> np.ndarray:
     return m[:, rows, cols].T.contiguous().numpy()  # (K, C)
 
 
+def _matrices33(M, name: str) -> torch.Tensor:
+    """``M`` as a float32 (float64 stays float64) tensor of 3x3 matrices ``(..., 3, 3)``, finite, or a ValueError."""
+    M = torch.as_tensor(M)
+    if M.ndim < 2 or M.shape[-2:] != (3, 3):
+        raise ValueError(f"{name}: expected (..., 3, 3), got {tuple(M.shape)}")
+    if M.dtype != torch.float64:
+        M = M.float()
+    if not torch.isfinite(M).all():
+        raise ValueError(f"{name}: input contains NaN or inf")
+    return M
+
+
 def svd_plus_torch(M: torch.Tensor) -> torch.Tensor:
     r"""The paper's SVD+: the rotation nearest to each 3x3 matrix ``(..., 3, 3)`` (notebook 06).
 
@@ -172,13 +184,7 @@ def svd_plus_torch(M: torch.Tensor) -> torch.Tensor:
 
     Computed in float32 (float64 stays float64); the same as ``geometry.svd_plus`` in numpy.
     """
-    M = torch.as_tensor(M)
-    if M.ndim < 2 or M.shape[-2:] != (3, 3):
-        raise ValueError(f"svd_plus_torch: expected (..., 3, 3), got {tuple(M.shape)}")
-    if M.dtype != torch.float64:
-        M = M.float()
-    if not torch.isfinite(M).all():
-        raise ValueError("svd_plus_torch: input contains NaN or inf")
+    M = _matrices33(M, "svd_plus_torch")
     U, _, Vh = torch.linalg.svd(M)
     d = torch.sign(torch.linalg.det(U @ Vh))
     d = torch.where(d == 0, torch.ones_like(d), d)
@@ -193,13 +199,7 @@ def up_first_torch(M: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     Computed in float32 (float64 stays float64); degenerate cases as there (a matrix without a y column falls
     back to :func:`svd_plus_torch`).
     """
-    M = torch.as_tensor(M)
-    if M.ndim < 2 or M.shape[-2:] != (3, 3):
-        raise ValueError(f"up_first_torch: expected (..., 3, 3), got {tuple(M.shape)}")
-    if M.dtype != torch.float64:
-        M = M.float()
-    if not torch.isfinite(M).all():
-        raise ValueError("up_first_torch: input contains NaN or inf")
+    M = _matrices33(M, "up_first_torch")
     size = torch.linalg.matrix_norm(M)[..., None]  # (..., 1) Frobenius
     y = M[..., :, 1]
     ny = y.norm(dim=-1, keepdim=True)
