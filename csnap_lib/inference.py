@@ -409,8 +409,8 @@ class Predictor:
     camera, laptop or mug carry the errors of its turn (13-74 degrees; shorter than 1 where the network hedges
     between ways the object could face). SVD+ fits all three columns at once and spreads those errors into the
     up axis (median 4.6-6.2 degrees off for those classes); ``"up_first"`` keeps the y column's direction
-    (notebook 08 shows both on test scenes). Bottles, bowls and
-    cans are unchanged (their rotation target has no turn about the up axis).
+    (notebook 08 shows both on test scenes). Bottles, bowls and cans are unchanged (their rotation target has
+    no turn about the up axis).
 
     ``facing``: for a camera, laptop or mug (when the network has facing bins), the regressed rotation may be
     turned about its own up axis (``geometry.with_facing_angle``) to a facing angle from the facing bins
@@ -508,7 +508,7 @@ class Predictor:
 
     @torch.no_grad()
     def decode(self, out: dict, scale_back=(1.0, 1.0), K=None) -> list:
-        """Output maps -> detections: peaks, vectors, rotations (``self.rotation``), classes, decoded and posed shapes.
+        """Output maps -> detections: peaks, vectors, rotations (``self.rotation``), classes, posed shapes.
 
         ``K``: the intrinsics at the network's resolution (default: the training camera's), used by the
         ``"peak"`` translation.
