@@ -130,7 +130,7 @@ def bench_network(repeat: int = 30) -> dict:
                 heat, peaks)[:, ::-1]
             t = torch.from_numpy(np.c_[uv, np.ones(len(peaks))] @ np.linalg.inv(K).T).float() * t[:, 2:3]
             face, conf = inference.facing_from_logits(inference.read_vectors(facing, peaks))
-            own = [geometry.facing_angle_deg(Rk, tk) for Rk, tk in zip(R.numpy(), t.numpy())]  # "combined"
+            own = geometry.facing_angles_deg(R.numpy(), t.numpy())  # "combined": the regressed facing angles
             angle, use = inference.combine_facing(face, conf, own)
             face = np.where(use, angle, face)
             R = torch.from_numpy(geometry.with_facing_angle(R.numpy(), t.numpy(), face)).float()  # all 6 turned

@@ -387,8 +387,20 @@ def facing_angle_deg(R, t) -> float:
     t = _as_array(t, "t", (3,))
     if R.ndim != 2 or t.ndim != 1 or not np.linalg.norm(t) > 0:
         raise ValueError("facing_angle_deg: expects one 3x3 rotation and a non-zero position (3,)")
-    a = float(np.degrees(_facing_angle_rad(R, t)))
-    return 180.0 if a <= -180.0 else a
+    return float(facing_angles_deg(R, t))
+
+
+def facing_angles_deg(R, t) -> np.ndarray:
+    """:func:`facing_angle_deg` of many objects at once: ``R`` (..., 3, 3), ``t`` (..., 3) -> degrees (...).
+
+    In (-180, 180]; a ``ValueError`` when any of them is undefined (see :func:`facing_angle_deg`).
+    """
+    R = _as_array(R, "R", (3, 3))
+    t = _as_array(t, "t", (3,))
+    if t.shape[:-1] != R.shape[:-2]:
+        raise ValueError(f"facing_angles_deg: R {R.shape} and t {t.shape} disagree")
+    a = np.degrees(_facing_angle_rad(R, t))
+    return np.where(a <= -180.0, a + 360.0, a)
 
 
 def with_facing_angle(R, t, angle_deg) -> np.ndarray:

@@ -538,11 +538,15 @@ class Predictor:
             turned = np.isin(cls, geometry.FACING_CLASS_IDS) & (face_p >= self.facing_min_confidence)
             if self.facing == "combined":
                 own = np.full(len(peaks), np.nan)  # the facing angle of the regressed rotation
-                for k in np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS)):
-                    try:
-                        own[k] = geometry.facing_angle_deg(R[k], t[k])
-                    except ValueError:  # seen along its up axis: no facing angle
-                        pass
+                ids = np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS))
+                try:  # all at once
+                    own[ids] = geometry.facing_angles_deg(R[ids], t[ids])
+                except ValueError:  # one is seen along its up axis: no facing angle
+                    for k in ids:
+                        try:
+                            own[k] = geometry.facing_angle_deg(R[k], t[k])
+                        except ValueError:
+                            pass
                 target, use = combine_facing(face, face_p, own, self.facing_min_confidence)
                 turned = np.isin(cls, geometry.FACING_CLASS_IDS) & use
             idx = np.flatnonzero(turned)

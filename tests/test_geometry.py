@@ -157,6 +157,13 @@ def test_facing_angle_follows_the_turn_and_ignores_where_the_object_stands():
         g.facing_angle_deg(up, np.zeros(3))
     with pytest.raises(ValueError):
         g.facing_angle_deg(np.eye(3), np.array([0.0, 1.0, 0.0]))  # looking along the up axis
+    # many at once: the same angles, in (-180, 180] (a half turn is +180)
+    Rs = np.stack([up @ g.rot_y(np.radians(a)) for a in (30.0, -75.0, 180.0)])
+    np.testing.assert_allclose(g.facing_angles_deg(Rs, np.tile(t, (3, 1))), [30.0, -75.0, 180.0], atol=1e-9)
+    with pytest.raises(ValueError):
+        g.facing_angles_deg(Rs, np.tile(t, (2, 1)))
+    with pytest.raises(ValueError):
+        g.facing_angles_deg(np.stack([up, np.eye(3)]), np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]))
 
 
 def test_with_facing_angle_turns_about_the_up_axis_only():
