@@ -360,18 +360,24 @@ def up_and_yaw_error_deg(R_pred, R_true) -> tuple[float, float]:
     return up, 180.0 if yaw <= -180.0 else yaw
 
 
-def _facing_angle_rad(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """The facing angle (radians, in [-pi, pi]) of checked arrays ``R`` (..., 3, 3) and ``t`` (..., 3)."""
+def _facing_angle_rad(R: np.ndarray, t: np.ndarray, undefined: str = "raise") -> np.ndarray:
+    """The facing angle (radians, in [-pi, pi]) of checked arrays ``R`` (..., 3, 3) and ``t`` (..., 3).
+
+    Where it is undefined (``t`` zero, or the camera looking along the up axis): a ``ValueError``, or NaN
+    with ``undefined="nan"``.
+    """
     y = R[..., :, 1] / np.linalg.norm(R[..., :, 1], axis=-1, keepdims=True)
     n_t = np.linalg.norm(t, axis=-1, keepdims=True)
-    if np.any(n_t == 0):
+    if undefined == "raise" and np.any(n_t == 0):
         raise ValueError("facing angle: the position t must not be zero")
-    v = -t / n_t  # towards the camera
+    v = -t / np.where(n_t > 0, n_t, 1.0)  # towards the camera
     v = v - np.sum(v * y, -1, keepdims=True) * y  # both within the object's horizontal plane
     z = R[..., :, 2] - np.sum(R[..., :, 2] * y, -1, keepdims=True) * y
-    if np.any(np.linalg.norm(v, axis=-1) < 1e-9) or np.any(np.linalg.norm(z, axis=-1) < 1e-9):
+    bad = (np.linalg.norm(v, axis=-1) < 1e-9) | (np.linalg.norm(z, axis=-1) < 1e-9)
+    if undefined == "raise" and np.any(bad):
         raise ValueError("facing angle: the camera looks along the object's up axis (or +z is vertical)")
-    return np.arctan2(np.sum(np.cross(v, z) * y, -1), np.sum(v * z, -1))
+    a = np.arctan2(np.sum(np.cross(v, z) * y, -1), np.sum(v * z, -1))
+    return np.where(bad, np.nan, a)
 
 
 def facing_angle_deg(R, t) -> float:
@@ -390,16 +396,19 @@ def facing_angle_deg(R, t) -> float:
     return float(facing_angles_deg(R, t))
 
 
-def facing_angles_deg(R, t) -> np.ndarray:
+def facing_angles_deg(R, t, undefined: str = "raise") -> np.ndarray:
     """:func:`facing_angle_deg` of many objects at once: ``R`` (..., 3, 3), ``t`` (..., 3) -> degrees (...).
 
-    In (-180, 180]; a ``ValueError`` when any of them is undefined (see :func:`facing_angle_deg`).
+    In (-180, 180]. Where one is undefined (see :func:`facing_angle_deg`): a ``ValueError``, or NaN with
+    ``undefined="nan"``.
     """
+    if undefined not in ("raise", "nan"):
+        raise ValueError(f"facing_angles_deg: undefined must be 'raise' or 'nan', got {undefined!r}")
     R = _as_array(R, "R", (3, 3))
     t = _as_array(t, "t", (3,))
     if t.shape[:-1] != R.shape[:-2]:
         raise ValueError(f"facing_angles_deg: R {R.shape} and t {t.shape} disagree")
-    a = np.degrees(_facing_angle_rad(R, t))
+    a = np.degrees(_facing_angle_rad(R, t, undefined))
     return np.where(a <= -180.0, a + 360.0, a)
 
 

@@ -534,30 +534,14 @@ class Predictor:
         R_regressed = R.copy()
         turned = np.zeros(len(peaks), dtype=bool)  # the confident cameras, laptops and mugs (class docstring)
         if face is not None and self.facing != "regressed":
-            target = face.astype(np.float64)
-            turned = np.isin(cls, geometry.FACING_CLASS_IDS) & (face_p >= self.facing_min_confidence)
-            if self.facing == "combined":
-                own = np.full(len(peaks), np.nan)  # the facing angle of the regressed rotation
-                ids = np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS))
-                try:  # all at once
-                    own[ids] = geometry.facing_angles_deg(R[ids], t[ids])
-                except ValueError:  # one is seen along its up axis: no facing angle
-                    for k in ids:
-                        try:
-                            own[k] = geometry.facing_angle_deg(R[k], t[k])
-                        except ValueError:
-                            pass
-                target, use = combine_facing(face, face_p, own, self.facing_min_confidence)
-                turned = np.isin(cls, geometry.FACING_CLASS_IDS) & use
+            ids = np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS))
+            own = np.full(len(peaks), np.nan)  # the regressed rotation's facing angle; NaN: seen along its up axis
+            own[ids] = geometry.facing_angles_deg(R[ids], t[ids], undefined="nan")
+            regressed = own if self.facing == "combined" else np.full(len(peaks), np.nan)  # NaN: bins alone
+            target, use = combine_facing(face, face_p, regressed, self.facing_min_confidence)
+            turned[ids] = use[ids] & np.isfinite(own[ids])
             idx = np.flatnonzero(turned)
-            try:  # all at once
-                R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
-            except ValueError:  # one is seen straight along its up axis: its facing angle is undefined
-                for k in idx:
-                    try:
-                        R[k] = geometry.with_facing_angle(R[k], t[k], target[k])
-                    except ValueError:
-                        turned[k] = False
+            R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
         dets = []
         for k, (row, col, score) in enumerate(peaks):

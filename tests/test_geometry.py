@@ -164,6 +164,11 @@ def test_facing_angle_follows_the_turn_and_ignores_where_the_object_stands():
         g.facing_angles_deg(Rs, np.tile(t, (2, 1)))
     with pytest.raises(ValueError):
         g.facing_angles_deg(np.stack([up, np.eye(3)]), np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]))
+    both = g.facing_angles_deg(np.stack([up, np.eye(3)]), np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]),
+                               undefined="nan")  # the second is seen along its up axis
+    assert both[0] == pytest.approx(0.0, abs=1e-9) and np.isnan(both[1])
+    with pytest.raises(ValueError, match="undefined"):
+        g.facing_angles_deg(up, t, undefined="zero")
 
 
 def test_with_facing_angle_turns_about_the_up_axis_only():
