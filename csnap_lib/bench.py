@@ -72,16 +72,17 @@ def bench_network(repeat: int = 30) -> dict:
     (``centersnap.inference_model``: BatchNorm folded, ``channels_last``, bf16 weights where the CPU has native
     bf16, fp32 otherwise; CUDA when present); ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
     fp32 weights) under bf16 autocast; ``..._min`` the fastest call (on
-    a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``: peak
-    extraction on a 640x480 output, reading 6 vectors, the rotation read up first (``Predictor``'s default), the
-    centre on the sub-cell peak's ray, the facing bins read and applied (to all 6, the most work), decoding 6
-    shape codes with the course's decoder (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the
-    paper's 2048) and moving the points into the camera frame, the steps of ``inference.Predictor.decode``.
+    a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``:
+    ``inference.Predictor.decode`` (its defaults) on the maps of a 640x480 image with 6 objects: peak
+    extraction, reading 6 vectors, the rotation read up first, the centre on the sub-cell peak's ray, the facing
+    bins read, combined and applied (6 cameras with confident bins: the most work), decoding 6 shape codes with
+    the course's decoder (``cfg.ae.n_out_points`` points; ``reconstruction_ms_2048`` with the paper's 2048),
+    moving the points into the camera frame and the boxes.
     """
     import numpy as np
     import torch
 
-    from csnap_lib import geometry, inference
+    from csnap_lib import geometry, inference, losses
     from csnap_lib.config import preset
     from csnap_lib.models import centersnap
     from csnap_lib.models.autoencoder import PointCloudAE
@@ -111,41 +112,29 @@ def bench_network(repeat: int = 30) -> dict:
         figures[f"network_gflops_{w}x{h}"] = round(centersnap.count_flops(model, h, w) / 1e9, 2)
 
     rng = np.random.default_rng(0)
-    heat = np.zeros((60, 80), np.float32)  # a 640x480 output with 6 objects
+    heat = torch.zeros(1, 1, 60, 80)  # the maps of a 640x480 image with 6 objects
     cells = [(8, 10), (15, 40), (30, 70), (45, 20), (50, 55), (25, 25)]
     for r, c in cells:
-        heat[r - 1:r + 2, c - 1:c + 2] = 0.5
-        heat[r, c] = 0.9
-    params = rng.normal(size=(141, 60, 80)).astype(np.float32)
-    facing = rng.normal(size=(24, 60, 80)).astype(np.float32)  # facing-bin logits
+        heat[0, 0, r - 1:r + 2, c - 1:c + 2] = 0.5
+        heat[0, 0, r, c] = 0.9
+    semantic = torch.zeros(1, 7, 60, 80)
+    semantic[:, 3] = 5.0  # cameras: the facing step runs for all 6 (the most work)
+    facing = torch.log(losses.facing_soft_labels(torch.tensor([40.0]), 24)[0] + 1e-6)  # confident bins
+    maps = {"heatmap": heat, "params": torch.from_numpy(rng.normal(size=(1, 141, 60, 80)).astype(np.float32)),
+            "semantic": semantic, "facing": facing[None, :, None, None].expand(1, 24, 60, 80).contiguous()}
     K = geometry.intrinsics(640, 480)
-    for label, n_points in (("reconstruction_ms", preset("course").ae.n_out_points), ("reconstruction_ms_2048", 2048)):
-        ae = PointCloudAE(128, n_points).eval()
-
-        def reconstruct(ae=ae):  # as Predictor.decode: peaks, vectors, the peak's ray, facing, decoding, posing
-            peaks = inference.extract_peaks(heat, 0.3)
-            code, R, t, s = inference.split_params(torch.from_numpy(inference.read_vectors(params, peaks)),
-                                                   rotation="up_first")  # Predictor's default
-            uv = inference.cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks]) + 8 * inference.subcell_offsets(
-                heat, peaks)[:, ::-1]
-            t = torch.from_numpy(np.c_[uv, np.ones(len(peaks))] @ np.linalg.inv(K).T).float() * t[:, 2:3]
-            face, conf = inference.facing_from_logits(inference.read_vectors(facing, peaks))
-            own = geometry.facing_angles_deg(R.numpy(), t.numpy())  # "combined": the regressed facing angles
-            angle, use = inference.combine_facing(face, conf, own)
-            face = np.where(use, angle, face)
-            R = torch.from_numpy(geometry.with_facing_angle(R.numpy(), t.numpy(), face)).float()  # all 6 turned
-            pts = ae.decode(code)  # (6, n_points, 3) canonical
-            return (s[:, None, None] * pts) @ R.transpose(1, 2) + t[:, None, :]  # (6, n_points, 3) camera
-
+    cfg = preset("course")
+    for label, n_points in (("reconstruction_ms", cfg.ae.n_out_points), ("reconstruction_ms_2048", 2048)):
+        predictor = inference.Predictor(model, PointCloudAE(128, n_points).eval(), cfg, device="cpu")
         times = []
 
-        def timed(reconstruct=reconstruct, times=times):
+        def timed(predictor=predictor, times=times):
             t0 = time.perf_counter()
-            reconstruct()
+            predictor.decode(maps, K=K)
             times.append(time.perf_counter() - t0)
-        with torch.no_grad():
-            assert reconstruct().shape == (6, n_points, 3)
-            figures[label] = round(1e3 * timeit(timed, repeat=repeat, warmup=3), 2)
+        dets = predictor.decode(maps, K=K)
+        assert len(dets) == 6 and all(d.points_cam.shape == (n_points, 3) and d.extras["facing_used"] for d in dets)
+        figures[label] = round(1e3 * timeit(timed, repeat=repeat, warmup=3), 2)
         figures[label + "_min"] = round(1e3 * min(times[3:]), 2)
     return figures
 
