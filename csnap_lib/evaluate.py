@@ -169,11 +169,19 @@ def default_out_dir(cfg: Config, split: str) -> Path:
     return REPO_ROOT / "results" / f"{cfg.name}_{split}"
 
 
+def _get_field(det, key: str, default=None):
+    return det.get(key, default) if isinstance(det, dict) else getattr(det, key, default)
+
+
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
-                     max_scenes: int | None = None, predictor=None) -> dict:
+                     max_scenes: int | None = None, predictor=None, fit_shapes: bool = True) -> dict:
     """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebook 09).
 
-    Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "timing"}`` and writes the AP curves
+    Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``.
+    ``refined`` is :func:`refine.refine_detections` (ICP, the yaw search) and, with ``fit_shapes`` and a
+    predictor that has an ``autoencoder``, the shape fit (:func:`refine.fit_shape`), whose reconstructions
+    ``reconstruction_refined`` measures like ``reconstruction`` the direct ones (``fitted``: how many of the
+    matched objects' fits were accepted). It writes the AP curves
     (``ap_direct.png``, ``ap_refined.png``) and ``table.md`` (our rows next to the paper's CAMERA25 rows) into
     ``out_dir`` (default :func:`default_out_dir`).
     """
@@ -193,6 +201,8 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
     direct, refined = [], []
     canon_pred, canon_gt, cam_pred, cam_gt, chamfer_cls = [], [], [], [], []
+    canon_ref, cam_ref, n_fitted = [], [], 0
+    decoder = getattr(predictor, "autoencoder", None) if fit_shapes else None
     t_net = t_rec = t_ref = 0.0
     n_ref = 0
     for f in tqdm(files, desc=f"evaluating {cfg.name}/{split}", disable=not progress):
@@ -202,7 +212,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
         t_net += predictor.timings["network_ms"]
         t_rec += predictor.timings["reconstruction_ms"]
         t0 = time.perf_counter()
-        ref = refine.refine_detections(dets, scene["depth"], scene["K"])
+        ref = refine.refine_detections(dets, scene["depth"], scene["K"], shape_decoder=decoder)
         t_ref += 1000 * (time.perf_counter() - t0)
         n_ref += len(dets)
         mv = min_pixels_at(cfg.net.min_visible_pixels, h, w)
@@ -215,6 +225,11 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
             canon_pred.append(dets[k].points_canon)
             canon_gt.append(true)
             cam_pred.append(dets[k].points_cam)
+            canon_ref.append(_get_field(ref[k], "points_canon"))
+            cam_ref.append(canonical_to_camera(_get_field(ref[k], "points_canon"), _get_field(ref[k], "R"),
+                                               _get_field(ref[k], "t"), _get_field(ref[k], "s")))
+            fit = ref[k].get("shape_fit") if isinstance(ref[k], dict) else getattr(ref[k], "extras", {}).get("shape_fit")
+            n_fitted += int(fit is not None and fit.accepted)
             cam_gt.append(canonical_to_camera(true, T[:3, :3], T[:3, 3], scene["scales"][i]))
             chamfer_cls.append(cid)
     th = metrics.DEFAULT_THRESHOLDS
@@ -227,14 +242,18 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
         out[name]["per_class"] = {c: {k: round(float(v[k]), 2) for k in NOCS_KEYS} for c, v in summary["per_class"].items()}
         if name != "direct_exact_iou":
             out[f"_curves_{name}"] = (iou_aps, pose_aps)
-    if chamfer_cls:
-        cd_mean, cd_cls = metrics.chamfer_per_category(canon_pred, canon_gt, chamfer_cls)
-        cam_mean, cam_cls = metrics.chamfer_per_category(cam_pred, cam_gt, chamfer_cls)
-    else:  # nothing matched (an untrained model): no reconstruction to measure
-        cd_mean, cd_cls, cam_mean, cam_cls = None, {}, None, {}
-    out["reconstruction"] = {"chamfer_mean": cd_mean, "chamfer_per_category": cd_cls,
-                             "chamfer_camera_frame_mean_m2": cam_mean, "chamfer_camera_frame_per_category_m2": cam_cls,
-                             "matched_objects": len(chamfer_cls)}
+    def chamfers(canon, cam) -> dict:
+        if chamfer_cls:
+            cd_mean, cd_cls = metrics.chamfer_per_category(canon, canon_gt, chamfer_cls)
+            cam_mean, cam_cls = metrics.chamfer_per_category(cam, cam_gt, chamfer_cls)
+        else:  # nothing matched (an untrained model): no reconstruction to measure
+            cd_mean, cd_cls, cam_mean, cam_cls = None, {}, None, {}
+        return {"chamfer_mean": cd_mean, "chamfer_per_category": cd_cls, "chamfer_camera_frame_mean_m2": cam_mean,
+                "chamfer_camera_frame_per_category_m2": cam_cls, "matched_objects": len(chamfer_cls)}
+
+    out["reconstruction"] = chamfers(canon_pred, cam_pred)
+    out["reconstruction_refined"] = {**chamfers(canon_ref, cam_ref), "fitted": n_fitted}
+    cd_cls, cd_ref_cls = out["reconstruction"]["chamfer_per_category"], out["reconstruction_refined"]["chamfer_per_category"]
     n = max(len(files), 1)
     out["timing"] = {"scenes": len(files), "network_ms_mean": t_net / n, "reconstruction_ms_mean": t_rec / n,
                      "refine_ms_per_object": t_ref / max(n_ref, 1), "detections": n_ref}
@@ -246,7 +265,9 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
         fig.savefig(out_dir / f"ap_{name}.png", dpi=80, bbox_inches="tight")
         plt.close(fig)
     table = metrics.results_table_markdown(out["direct"], out["refined"], title=f"Ours ({cfg.name} {split}, {len(files)} scenes)")
-    table += "\n\n" + metrics.chamfer_table_markdown(cd_cls, title=f"Ours ({cfg.name} {split})") + "\n"
+    table += "\n\n" + metrics.chamfer_table_markdown(
+        cd_cls, title=f"Ours ({cfg.name} {split}), direct",
+        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None else None) + "\n"
     (out_dir / "table.md").write_text(table)
     folder = out_dir.resolve()
     out["outputs"] = {"folder": str(folder.relative_to(REPO_ROOT) if folder.is_relative_to(REPO_ROOT) else folder),

@@ -696,20 +696,27 @@ def chamfer_per_category(pred_points, gt_points, class_ids) -> tuple[float, dict
     return float(np.mean(list(by_name.values()))), by_name
 
 
-def chamfer_table_markdown(per_category: Mapping, title: str = "Ours (course data)") -> str:
+def chamfer_table_markdown(per_category: Mapping, title: str = "Ours (course data)",
+                           extra: Mapping[str, Mapping] | None = None) -> str:
     """Paper Table II layout (CAMERA25, Chamfer x 1e-2): the paper's CenterSnap row and ours (notebook 09).
 
     ``per_category`` maps category names (and optionally ``"mean"``) to Chamfer distances in squared units
-    of the canonical frame (unit bounding-box diagonal), as :func:`chamfer_per_category` returns them.
+    of the canonical frame (unit bounding-box diagonal), as :func:`chamfer_per_category` returns them;
+    ``extra`` maps the titles of further rows (the refined reconstructions) to such mappings.
     """
     cols = list(CATEGORY_NAMES) + ["mean"]
-    ours = {k: float(v) * 100.0 for k, v in per_category.items()}
-    if "mean" not in ours:
-        present = [ours[c] for c in CATEGORY_NAMES if c in ours]
-        ours["mean"] = float(np.mean(present)) if present else float("nan")
+
+    def row(name: str, values: Mapping) -> str:
+        ours = {k: float(v) * 100.0 for k, v in values.items()}
+        if "mean" not in ours:
+            present = [ours[c] for c in CATEGORY_NAMES if c in ours]
+            ours["mean"] = float(np.mean(present)) if present else float("nan")
+        return f"| {name} | " + " | ".join("–" if c not in ours or not np.isfinite(ours[c]) else f"{ours[c]:.2f}"
+                                           for c in cols) + " |"
+
     lines = ["| Method | " + " | ".join(c.capitalize() for c in cols) + " |", "|---|" + "---:|" * len(cols)]
     lines.append("| CenterSnap (paper, CAMERA25) | " + " | ".join(f"{PAPER_TABLE2_CAMERA25_CD[c]:.2f}" for c in cols)
                  + " |")
-    lines.append(f"| {title} | " + " | ".join("–" if c not in ours or not np.isfinite(ours[c]) else f"{ours[c]:.2f}"
-                                              for c in cols) + " |")
+    lines.append(row(title, per_category))
+    lines.extend(row(name, values) for name, values in (extra or {}).items())
     return "\n".join(lines)

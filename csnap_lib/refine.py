@@ -580,38 +580,249 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     return base
 
 
+# ------------------------------------------------------------------------------------------- shape fit
+@dataclass(frozen=True)
+class ShapeFitResult:
+    """The outcome of :func:`fit_shape` (notebook 09).
+
+    ``code`` (L,) the fitted shape code, ``points_canon`` (P, 3) its decoded canonical points and ``s`` the
+    fitted metric scale (the inputs when the fit did not lower the cost: then ``accepted`` is False).
+    ``cost_before`` / ``cost_after`` are the data cost (observed-to-model term plus free-space term, without
+    the pull towards the predicted code) at the input and at the returned shape; ``n_observed`` counts the
+    observed points the fit used (fewer than ``min_points``: nothing fitted, the costs NaN), ``observed`` (n, 3)
+    those points in the canonical frame at the input scale (``R^T (q - t) / s``), to look at.
+    """
+
+    code: np.ndarray
+    points_canon: np.ndarray
+    s: float
+    cost_before: float
+    cost_after: float
+    n_observed: int
+    accepted: bool
+    observed: np.ndarray | None = None
+
+
+def _decoder_fn(decoder):
+    """A callable codes (B, L) -> points (B, P, 3) from an auto-encoder (its ``decode``) or a decoder."""
+    fn = getattr(decoder, "decode", decoder)
+    if not callable(fn):
+        raise ValueError(f"fit_shape: decoder must be an auto-encoder or a callable, got {type(decoder).__name__}")
+    return fn
+
+
+def _shape_observation(P, R, t, s, d, K, valid, margin: float, floor: float, max_points: int):
+    """The observed points (canonical frame, divided by ``s``) of the object: the valid pixels whose 3D point
+    lies inside the posed model's box grown by ``margin``, less those within ``floor`` (canonical units) of the
+    box's bottom, where the table is."""
+    centre, half = _box_of(P, s, margin)
+    v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
+    if v1 <= v0 or u1 <= u0:
+        return np.zeros((0, 3))
+    crop = d[v0:v1, u0:u1]
+    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
+    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)
+    Q = pts[valid[v0:v1, u0:u1]]  # (n, 3) camera frame
+    Qc = (Q - t) @ R / s  # canonical frame, p_c = R^T (q - t) / s
+    keep = np.all(np.abs(Qc - centre / s) <= half / s, axis=1) & (Qc[:, 1] > P[:, 1].min() + floor)
+    Qc = Qc[keep]
+    if len(Qc) > max_points:  # an even subset, the same on every call
+        Qc = Qc[np.linspace(0, len(Qc) - 1, max_points).round().astype(int)]
+    return Qc
+
+
+def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) -> ShapeFitResult:
+    """Fit the shape code (and the scale) of a posed detection to the depth around it (notebook 09).
+
+    The course's addition to CenterSnap-R: the network's shape code of a novel object is a guess from one image
+    (its Chamfer distance is several times the auto-encoder's own), while the depth shows the visible side of
+    the object. With the pose ``(R, t)`` fixed, ``iterations`` Adam steps (learning rate ``lr``) on the code
+    ``z`` and, with ``fit_scale``, a log-scale ``rho`` (at most ``max_scale_change`` either way) minimise
+
+    - the mean of ``min(dist, trunc)^2 / trunc^2`` from every observed point (canonical frame; the pixels inside
+      the posed box grown by ``margin``, not in ``exclude_mask``, less the table: within ``floor`` of the box's
+      bottom) to the nearest decoded point scaled by ``exp(rho)``: the model must explain what is seen, and an
+      observed point farther than ``trunc`` (canonical units, 1 = the object's diagonal) is an outlier;
+    - ``free_space_weight`` times the mean squared depth (in units of ``trunc`` of the object's size, capped
+      at 1) by which posed model points float in front of the observed surface (more than ``free_space_tol``
+      metres), since the camera sees through that space: the model must not grow into it;
+    - ``reg`` times the mean squared change of the code over the code's mean square: the pull towards the
+      network's guess that keeps the unseen side plausible.
+
+    The result is kept only when the data cost (the first two terms) went down. ``decoder`` is the shape
+    auto-encoder (its ``decode`` is used) or any callable codes ``(B, L)`` -> points ``(B, P, 3)``; its
+    parameters are not changed and get no gradient. Measured on 40 validation scenes (course model, after the
+    pose refinement): Chamfer of the matched objects 2.48e-3 -> 1.96e-3 (laptops 5.2e-3 -> 3.2e-3, cameras
+    5.8e-3 -> 5.0e-3), scale error 5.1 % -> 4.9 %; without the scale 2.13e-3, with 60 steps 2.15e-3, with the
+    free-space weight 4 2.56e-3 (bowls grow into their opening), ``reg`` 0 to 0.3 within 0.01e-3; 1500 observed
+    points instead of 600: 2.00e-3 for 60 % more time; ``trunc`` 0.1: 2.26e-3; ``margin`` 1.3: 2.07e-3 and IOU50
+    76.7 -> 74.5 (the shapes grow into the table and the neighbours), 1.1 leaves it at 76.7. With ``margin`` 1.1
+    a shape or scale more than about 10 % too small cannot see its whole object: the network's are closer.
+    """
+    return fit_shapes(decoder, [code], [(R, t, s)], depth, K, exclude_masks=[exclude_mask], **params)[0]
+
+
+def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 30, lr: float = 0.02,
+               reg: float = 0.1, trunc: float = 0.05, free_space_weight: float = 1.0, free_space_tol: float = 0.01,
+               fit_scale: bool = True, max_scale_change: float = 0.2, margin: float = 1.1, floor: float = 0.02,
+               max_points: int = 600, min_points: int = 30) -> list[ShapeFitResult]:
+    """:func:`fit_shape` for several detections of one image at once: ``codes`` (B, L), ``poses`` B tuples
+    ``(R, t, s)``, ``exclude_masks`` None or B masks (each None or (H, W) bool). The fits are independent (Adam
+    works per element, and each object's cost depends on its own code and scale only); one batch shares the
+    decoder's calls, about three times faster than one fit after another."""
+    import torch
+
+    fn = _decoder_fn(decoder)
+    z0 = np.asarray(codes, dtype=np.float32)
+    if z0.ndim != 2 or z0.shape[1] == 0 or not np.all(np.isfinite(z0)):
+        raise ValueError(f"fit_shape: codes must be finite (B, L) vectors, got shape {z0.shape}")
+    if len(poses) != len(z0) or (exclude_masks is not None and len(exclude_masks) != len(z0)):
+        raise ValueError(f"fit_shape: {len(z0)} codes need as many poses and exclude masks, got {len(poses)} and "
+                         f"{None if exclude_masks is None else len(exclude_masks)}")
+    Rs, ts, ss = [], [], []
+    for R, t, sc in poses:
+        R, t, sc = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(-1), float(sc)
+        if R.shape != (3, 3) or not geometry.is_rotation(R, atol=1e-4) or t.shape != (3,) or not (np.isfinite(sc) and sc > 0):
+            raise ValueError(f"fit_shape: needs a rotation R (3, 3), t (3,) and s > 0, got {R.shape}, {t.shape}, {sc}")
+        Rs.append(R), ts.append(t), ss.append(sc)
+    if int(iterations) < 0 or not (lr > 0 and reg >= 0 and trunc > 0 and free_space_weight >= 0
+                                   and 0 <= max_scale_change < 1):
+        raise ValueError("fit_shape: iterations >= 0, lr > 0, reg >= 0, trunc > 0, free_space_weight >= 0 and "
+                         f"0 <= max_scale_change < 1 required, got {iterations}, {lr}, {reg}, {trunc}, "
+                         f"{free_space_weight}, {max_scale_change}")
+    d, Kc = _check_depth_k(depth, K, "fit_shape")
+    if len(z0) == 0:
+        return []
+    param = next(iter(getattr(decoder, "parameters", lambda: iter(()))()), None)
+    dev, dt = (param.device, param.dtype) if param is not None else (torch.device("cpu"), torch.float32)
+
+    def decode(z):  # (B, L) float32 -> (B, P, 3) float32 on the CPU
+        return fn(z.to(dev, dt)).float().cpu()
+
+    with torch.no_grad():
+        P0 = decode(torch.from_numpy(z0)).numpy().astype(np.float64)  # (B, P, 3)
+    obs = []
+    for b in range(len(z0)):
+        valid = d > 0
+        if exclude_masks is not None and exclude_masks[b] is not None:
+            valid &= ~np.asarray(exclude_masks[b], dtype=bool)
+        obs.append(_shape_observation(P0[b], Rs[b], ts[b], ss[b], d, Kc, valid, float(margin), float(floor),
+                                      int(max_points)))
+    results = [ShapeFitResult(z0[b], P0[b].astype(np.float32), ss[b], float("nan"), float("nan"), len(obs[b]), False,
+                              obs[b]) for b in range(len(z0))]
+    idx = [b for b in range(len(z0)) if len(obs[b]) >= max(int(min_points), 1)]
+    if not idx or int(iterations) == 0:
+        return results
+
+    n = max(len(obs[b]) for b in idx)
+    q = torch.zeros(len(idx), n, 3)
+    mask = torch.zeros(len(idx), n)
+    for j, b in enumerate(idx):
+        q[j, :len(obs[b])] = torch.from_numpy(obs[b].astype(np.float32))
+        mask[j, :len(obs[b])] = 1.0
+    count = mask.sum(dim=1)  # (J,)
+    Rt = torch.from_numpy(np.stack([Rs[b] for b in idx]).astype(np.float32))  # (J, 3, 3)
+    tt = torch.from_numpy(np.stack([ts[b] for b in idx]).astype(np.float32))  # (J, 3)
+    st = torch.tensor([ss[b] for b in idx], dtype=torch.float32)  # (J,)
+    dep = torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32))
+    fx, fy, cx, cy = (float(Kc[0, 0]), float(Kc[1, 1]), float(Kc[0, 2]), float(Kc[1, 2]))
+    h, w = d.shape
+    zt0 = torch.from_numpy(z0[idx])  # (J, L)
+    norm = torch.from_numpy(np.maximum(np.mean(z0[idx].astype(np.float64) ** 2, axis=1), 1e-12).astype(np.float32))
+    lim = float(np.log1p(max_scale_change))
+
+    def data_cost(zz, rr):  # (J, L), (J,) -> (J,) each object's cost
+        X = decode(zz) * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
+        near = torch.cdist(q, X).min(dim=2).values  # (J, n)
+        cost = (torch.clamp(near, max=trunc) ** 2 * mask).sum(dim=1) / count / trunc ** 2
+        if free_space_weight > 0:
+            Xc = torch.einsum("jpk,jlk->jpl", X * st[:, None, None], Rt) + tt[:, None, :]  # (J, P, 3) camera frame
+            zc = Xc[..., 2].clamp_min(1e-4)
+            u = torch.round(fx * Xc[..., 0] / zc + cx).long()
+            v = torch.round(fy * Xc[..., 1] / zc + cy).long()
+            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            seen = dep[v.clamp(0, h - 1), u.clamp(0, w - 1)] * inside  # (J, P) observed depth, 0 = none
+            ahead = torch.relu(seen - zc - free_space_tol) * (seen > 0)  # metres in front of the observed surface
+            cost = cost + free_space_weight * (ahead / (st[:, None] * trunc)).clamp(max=1.0).pow(2).mean(dim=1)
+        return cost
+
+    z = zt0.clone().requires_grad_(True)
+    rho = torch.zeros(len(idx), requires_grad=bool(fit_scale))
+    opt = torch.optim.Adam([z, rho] if fit_scale else [z], lr=float(lr))
+    with torch.no_grad():
+        before = data_cost(zt0, torch.zeros(len(idx)))
+    with torch.enable_grad():
+        for _ in range(int(iterations)):
+            # the sum: each object's gradient is its own cost's (Adam scales each element by itself)
+            loss = (data_cost(z, rho) + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
+            grads = torch.autograd.grad(loss, [z, rho] if fit_scale else [z])  # the decoder's own grads untouched
+            z.grad = grads[0]
+            if fit_scale:
+                rho.grad = grads[1]
+            opt.step()
+            if fit_scale:
+                with torch.no_grad():
+                    rho.clamp_(-lim, lim)
+    with torch.no_grad():
+        after = data_cost(z, rho)
+        pts = decode(z).numpy()
+    for j, b in enumerate(idx):
+        bf, af = float(before[j]), float(after[j])
+        if af < bf:
+            results[b] = ShapeFitResult(z[j].detach().numpy().astype(np.float32), pts[j].astype(np.float32),
+                                        ss[b] * float(torch.exp(rho[j].detach())), bf, af, len(obs[b]), True, obs[b])
+        else:
+            results[b] = dataclasses.replace(results[b], cost_before=bf, cost_after=bf)
+    return results
+
+
 # ------------------------------------------------------------------------------------- many objects
 def _get(det: Any, key: str):
     if isinstance(det, Mapping):
         if key not in det:
-            raise ValueError(f"refine_detections: a detection dict lacks key {key!r} (needs R, t, s, points_canon)")
+            raise ValueError(f"refine_detections: a detection dict lacks key {key!r} (needs R, t, s, points_canon; code for the shape fit)")
         return det[key]
     if not hasattr(det, key):
-        raise ValueError(f"refine_detections: a detection lacks attribute {key!r} (needs R, t, s, points_canon)")
+        raise ValueError(f"refine_detections: a detection lacks attribute {key!r} (needs R, t, s, points_canon; code for the shape fit)")
     return getattr(det, key)
 
 
-def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult):
+def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult, shape: ShapeFitResult | None = None):
+    """A copy of ``det`` with the refined pose and, when ``shape`` is given and accepted, the fitted shape code,
+    canonical points and scale (its derived camera-frame fields and box recomputed)."""
+    new = {"R": R, "t": t}
+    if shape is not None and shape.accepted:
+        new.update(code=shape.code, points_canon=shape.points_canon, s=shape.s)
     if isinstance(det, Mapping):
         out = dict(det)
-        out["R"], out["t"], out["refine"] = R, t, result
+        out.update(new)
+        out["refine"] = result
+        if shape is not None:
+            out["shape_fit"] = shape
         return out
     if dataclasses.is_dataclass(det) and not isinstance(det, type):
         names = {f.name for f in dataclasses.fields(det)}
-        moved = {}  # keep the derived camera-frame fields of a Detection in step with the new pose
-        if "points_cam" in names:
-            moved["points_cam"] = geometry.canonical_to_camera(det.points_canon, R, t, det.s).astype(np.float32)
+        new = {k: v for k, v in new.items() if k in names or k in ("R", "t")}
+        P = new.get("points_canon", det.points_canon)
+        sc = new.get("s", det.s)
+        if "size" in names and "points_canon" in new:
+            new["size"] = (2.0 * np.abs(P).max(axis=0)).astype(np.float64)  # NOCS convention, as predicted
+        if "points_cam" in names:  # keep the derived camera-frame fields of a Detection in step
+            new["points_cam"] = geometry.canonical_to_camera(P, R, t, sc).astype(np.float32)
         if "box_cam" in names and "size" in names:
-            moved["box_cam"] = geometry.canonical_to_camera(geometry.box_corners(det.size), R, t, det.s)
-        return dataclasses.replace(det, R=R, t=t, **moved)
+            new["box_cam"] = geometry.canonical_to_camera(geometry.box_corners(new.get("size", det.size)), R, t, sc)
+        if "extras" in names and shape is not None:
+            new["extras"] = {**det.extras, "shape_fit": shape}
+        return dataclasses.replace(det, **new)
     out = copy.copy(det)
-    out.R, out.t = R, t
+    for k, v in new.items():
+        setattr(out, k, v)
     return out
 
 
 def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = True,
                       return_results: bool = False, yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
-                      **kwargs):
+                      shape_decoder=None, shape_kwargs: Mapping | None = None, **kwargs):
     """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 09).
 
     Each detection is a dict or an object with ``R``, ``t``, ``s`` and ``points_canon``; a dict copy also
@@ -622,7 +833,12 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
     the enlarged crop does not pull the pose; points inside both boxes are kept (they may well be ours).
     A detection whose ``class_id`` is in ``yaw_search_classes`` (default camera, laptop, mug) is refined with
     :func:`yaw_search`, any other with :func:`refine_pose`; pass ``yaw_search_classes=()`` for plain ICP.
-    ``kwargs`` go to :func:`refine_pose`. With ``return_results`` returns ``(copies, results)``.
+    With a ``shape_decoder`` (the shape auto-encoder) each detection's shape code and scale are then fitted to
+    the depth at the refined pose with :func:`fit_shape` (``shape_kwargs`` go to it; a detection needs a
+    ``code``); an accepted fit replaces ``code``, ``points_canon`` and ``s`` (and a Detection's ``size``,
+    ``points_cam``, ``box_cam``), and the :class:`ShapeFitResult` is kept under ``"shape_fit"`` (a dict) or
+    ``extras["shape_fit"]`` (a Detection). ``kwargs`` go to :func:`refine_pose`. With ``return_results`` returns
+    ``(copies, results)``.
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
     poses = []
@@ -645,7 +861,7 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
 
     user_mask = kwargs.pop("exclude_mask", None)
     searched = {int(c) for c in yaw_search_classes}
-    out, results = [], []
+    results, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = None if user_mask is None else np.asarray(user_mask, dtype=bool).copy()
         if inside:
@@ -659,5 +875,11 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
         fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
         res = fit(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
         results.append(res)
-        out.append(_with_pose(det, res.R, res.t, res))
+        masks.append(mask)
+    shapes = [None] * len(detections)
+    if shape_decoder is not None and len(detections):
+        codes = np.stack([np.asarray(_get(det, "code"), dtype=np.float32).reshape(-1) for det in detections])
+        shapes = fit_shapes(shape_decoder, codes, [(r.R, r.t, p[2]) for r, p in zip(results, poses, strict=True)],
+                            d, Kc, exclude_masks=masks, **dict(shape_kwargs or {}))
+    out = [_with_pose(det, r.R, r.t, r, sh) for det, r, sh in zip(detections, results, shapes, strict=True)]
     return (out, results) if return_results else out

@@ -128,6 +128,9 @@ def test_evaluate_network_with_a_perfect_predictor(tmp_path):
         sum(int(np.sum((s["class_ids"] > 0) & (s["visible_pixels"] < min_pixels_at(CFG.net.min_visible_pixels, h, w))))
             for s in scenes)
     assert rec["chamfer_mean"] == pytest.approx(0.0, abs=1e-12)  # the true points are the prediction
+    ref = out["reconstruction_refined"]  # no auto-encoder in this predictor: no shape fit, the same points
+    assert ref["fitted"] == 0 and ref["matched_objects"] == rec["matched_objects"]
+    assert ref["chamfer_mean"] == pytest.approx(0.0, abs=1e-12)
     assert out["timing"]["scenes"] == 4 and out["timing"]["network_ms_mean"] == 1.0
     assert out["outputs"]["files"] == ["ap_direct.png", "ap_refined.png", "table.md"]
     for f in out["outputs"]["files"]:
@@ -180,5 +183,9 @@ def test_cli_writes_the_centersnap_sections(tmp_path):
         for k in evaluate.NOCS_KEYS:
             assert data[name][k] is None or 0.0 <= data[name][k] <= 100.0
     assert {"chamfer_mean", "chamfer_per_category", "matched_objects"} <= set(data["reconstruction"])
+    fitted = data["reconstruction_refined"]  # the tiny model's predictor has the auto-encoder: shapes are fitted
+    assert {"chamfer_mean", "chamfer_per_category", "matched_objects", "fitted"} <= set(fitted)
+    assert fitted["matched_objects"] == data["reconstruction"]["matched_objects"]
+    assert 0 <= fitted["fitted"] <= fitted["matched_objects"]
     assert data["timing"]["scenes"] == CFG.data.n_test
     assert data["outputs"]["files"] == ["ap_direct.png", "ap_refined.png", "table.md"]

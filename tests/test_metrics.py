@@ -358,6 +358,8 @@ def test_paper_constants_and_table():
     with pytest.raises(ValueError, match="iou25"):
         M.results_table_markdown({"iou50": 1.0})
     assert "0.29" in M.chamfer_table_markdown({"camera": 0.003})
+    two = M.chamfer_table_markdown({"camera": 0.003}, title="direct", extra={"refined": {"camera": 0.002}})
+    assert two.splitlines()[3].startswith("| direct |") and two.splitlines()[4].startswith("| refined | – | – | 0.20 |")
 
 
 def test_plot_ap_curves(perfect_results):

@@ -319,3 +319,136 @@ def test_yaw_search_keeps_a_right_pose_and_refine_detections_uses_it_by_class():
         assert (errors(det.R, det.t, R, t)[0] < 3.0) == turned  # camera (3) searched, bottle (1) not
     with pytest.raises(ValueError, match="n_hypotheses"):
         refine.yaw_search(P, R0, t0, S, depth, K, n_hypotheses=0)
+
+
+# -------------------------------------------------------------------------------------------- shape fit
+class BoxDecoder:
+    """A differentiable stand-in for the shape decoder: code (B, 3) = log of the box extents over EXTENTS."""
+
+    def __init__(self, n=1024):
+        import torch
+
+        self.unit = torch.from_numpy((box_surface(n, np.random.default_rng(11)) / EXTENTS).astype(np.float32))
+
+    def __call__(self, z):
+        import torch
+
+        return self.unit[None] * torch.from_numpy(EXTENTS.astype(np.float32)) * torch.exp(z[:, None, :3])
+
+
+def fitted_extents(res) -> np.ndarray:
+    return np.asarray(res.points_canon).max(axis=0) - np.asarray(res.points_canon).min(axis=0)
+
+
+def test_fit_shape_recovers_the_box_it_sees(scene):
+    T_cw, R, t, depth, _ = scene
+    wrong = np.log([1.2, 0.85, 1.15]).astype(np.float32)
+    # a box 15 % too small needs a crop wider than the default 1.1 times the box to see the whole object
+    res = refine.fit_shape(BoxDecoder(), wrong, R, t, S, depth, K, iterations=80, fit_scale=False, reg=0.0,
+                           margin=1.3)
+    assert res.accepted and res.cost_after < 0.5 * res.cost_before and res.n_observed >= 30
+    before = np.abs(np.exp(wrong) - 1).max()
+    after = np.abs(fitted_extents(res) / EXTENTS - 1).max()
+    assert before > 0.14 and after < 0.05, (before, after, fitted_extents(res) / EXTENTS)
+    assert res.s == S  # the scale was not fitted
+    assert res.observed.shape == (res.n_observed, 3) and np.abs(res.observed).max() < 0.6  # canonical units
+
+
+def test_fit_shape_fits_the_scale(scene):
+    T_cw, R, t, depth, _ = scene
+    res = refine.fit_shape(BoxDecoder(), np.zeros(3, np.float32), R, t, 0.85 * S, depth, K, iterations=80,
+                           reg=10.0, margin=1.3)  # the code held near the (right) shape: the scale has to move
+    assert res.accepted and abs(res.s / S - 1) < 0.04, res.s / S
+    capped = refine.fit_shape(BoxDecoder(), np.zeros(3, np.float32), R, t, 0.9 * S, depth, K, iterations=80,
+                              reg=10.0, max_scale_change=0.05, margin=1.2)
+    assert capped.accepted and abs(capped.s / (0.9 * S * 1.05) - 1) < 1e-5, capped.s / S  # grows up to the cap
+
+
+def test_fit_shape_without_an_observation_keeps_the_input(scene):
+    T_cw, R, t, depth, _ = scene
+    code = np.log([1.2, 0.85, 1.15]).astype(np.float32)
+    res = refine.fit_shape(BoxDecoder(), code, R, t, S, np.zeros_like(depth), K)
+    assert not res.accepted and res.n_observed == 0 and res.s == S and np.array_equal(res.code, code)
+    np.testing.assert_allclose(fitted_extents(res), np.exp(code) * EXTENTS, rtol=1e-5)
+    masked = refine.fit_shape(BoxDecoder(), code, R, t, S, depth, K, exclude_mask=np.ones(depth.shape, bool))
+    assert not masked.accepted and masked.n_observed == 0
+
+
+def test_fit_shape_input_validation(scene):
+    T_cw, R, t, depth, _ = scene
+    dec, z = BoxDecoder(), np.zeros(3, np.float32)
+    for bad in ({"iterations": -1}, {"lr": 0.0}, {"trunc": 0.0}, {"max_scale_change": 1.0}, {"reg": -1.0}):
+        with pytest.raises(ValueError, match="fit_shape"):
+            refine.fit_shape(dec, z, R, t, S, depth, K, **bad)
+    with pytest.raises(ValueError, match="rotation"):
+        refine.fit_shape(dec, z, 2 * R, t, S, depth, K)
+    with pytest.raises(ValueError, match="s > 0"):
+        refine.fit_shape(dec, z, R, t, -1.0, depth, K)
+    with pytest.raises(ValueError, match="finite"):
+        refine.fit_shape(dec, np.array([np.nan, 0, 0]), R, t, S, depth, K)
+    with pytest.raises(ValueError, match="callable"):
+        refine.fit_shape(3, z, R, t, S, depth, K)
+
+
+@dataclasses.dataclass
+class CodedDet:
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    code: np.ndarray
+    points_canon: np.ndarray
+    size: np.ndarray
+    points_cam: np.ndarray
+    box_cam: np.ndarray
+    class_id: int = 1
+    extras: dict = dataclasses.field(default_factory=dict)
+
+
+def test_refine_detections_fits_shapes_with_a_real_decoder_untouched(scene):
+    import torch
+
+    from csnap_lib.models.autoencoder import PointCloudAE
+
+    T_cw, R, t, depth, _ = scene
+    dec = BoxDecoder()
+    code = np.log([1.06, 0.95, 1.05]).astype(np.float32)
+    P = dec(torch.from_numpy(code)[None])[0].numpy()
+    size = 2 * np.abs(P).max(axis=0)
+    det = CodedDet(R, t, S, code, P, size, G.canonical_to_camera(P, R, t, S), G.canonical_to_camera(G.box_corners(size), R, t, S))
+    as_dict = {"R": R, "t": t, "s": S, "points_canon": P, "code": code, "class_id": 1}
+    out = refine.refine_detections([det, as_dict], depth, K, exclude_others=False, shape_decoder=dec,
+                                   shape_kwargs={"iterations": 80, "fit_scale": False, "reg": 0.0})
+    fit = out[0].extras["shape_fit"]
+    assert fit.accepted and out[1]["shape_fit"].accepted and det.extras == {}  # the input is untouched
+    assert np.array_equal(out[0].code, fit.code) and np.array_equal(out[0].points_canon, fit.points_canon)
+    # (how close the fitted box comes is the test above: here the ICP first shifts the pose to suit the wrong box)
+    assert fit.cost_after < fit.cost_before and fit.s == S
+    np.testing.assert_allclose(out[0].size, 2 * np.abs(fit.points_canon).max(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(out[0].points_cam, G.canonical_to_camera(out[0].points_canon, out[0].R, out[0].t, out[0].s),
+                               atol=1e-5)
+    np.testing.assert_allclose(out[0].box_cam, G.canonical_to_camera(G.box_corners(out[0].size), out[0].R, out[0].t,
+                                                                     out[0].s), atol=1e-9)
+    # an auto-encoder is used through its decode, and its parameters get no gradient
+    ae = PointCloudAE(latent_dim=8, n_out_points=256).eval()
+    res = refine.fit_shape(ae, np.zeros(8, np.float32), R, t, S, depth, K, iterations=3, min_points=1)
+    assert res.code.shape == (8,) and res.points_canon.shape == (256, 3)
+    assert all(p.grad is None for p in ae.parameters())
+    with pytest.raises(ValueError, match="code"):
+        refine.refine_detections([{"R": R, "t": t, "s": S, "points_canon": P}], depth, K, shape_decoder=dec)
+
+
+def test_fit_shapes_in_one_batch_equal_one_at_a_time():
+    T_cw = camera()
+    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
+    depth = raycast(T_cw, truth)
+    codes = np.log([[1.1, 0.9, 1.1], [0.92, 1.05, 1.08], [1.0, 1.0, 1.0]]).astype(np.float32)
+    poses = [(truth[0][0], truth[0][1], S), (truth[1][0], truth[1][1], 0.95 * S), (truth[0][0], truth[0][1] + 5.0, S)]
+    batch = refine.fit_shapes(BoxDecoder(), codes, poses, depth, K, iterations=20)
+    one = [refine.fit_shape(BoxDecoder(), c, *p, depth, K, iterations=20) for c, p in zip(codes, poses, strict=True)]
+    assert [r.accepted for r in batch] == [r.accepted for r in one] == [True, True, False]  # the third sees nothing
+    for a, b in zip(batch, one, strict=True):
+        np.testing.assert_allclose(a.code, b.code, atol=1e-5)
+        assert a.s == pytest.approx(b.s, rel=1e-5) and a.n_observed == b.n_observed
+    assert refine.fit_shapes(BoxDecoder(), np.zeros((0, 3), np.float32), [], depth, K) == []
+    with pytest.raises(ValueError, match="as many poses"):
+        refine.fit_shapes(BoxDecoder(), codes, poses[:2], depth, K)
