@@ -642,7 +642,7 @@ def results_table_markdown(direct: Mapping, refined: Mapping | None = None,
             ("CenterSnap-R (paper, CAMERA25)", PAPER_TABLE1_CAMERA25["CenterSnap-R"]),
             (f"{title}: CenterSnap", direct)]
     if refined is not None:
-        rows.append((f"{title}: CenterSnap-R (ICP)", refined))
+        rows.append((f"{title}: CenterSnap-R (ICP, shape fit)", refined))
     for name, d in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(d[k]) for k in TABLE1_KEYS) + " |")
     return "\n".join(lines)
