@@ -181,7 +181,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     ``refined`` is :func:`refine.refine_detections` (ICP, the yaw search) and, with ``fit_shapes`` and a
     predictor that has an ``autoencoder``, the shape fit (:func:`refine.fit_shape`), whose reconstructions
     ``reconstruction_refined`` measures like ``reconstruction`` the direct ones (``fitted``: how many of the
-    matched objects' fits were accepted). It writes the AP curves
+    matched objects' fits were accepted; ``timing["refine_ms_per_object"]`` includes the fit). It writes the AP curves
     (``ap_direct.png``, ``ap_refined.png``) and ``table.md`` (our rows next to the paper's CAMERA25 rows) into
     ``out_dir`` (default :func:`default_out_dir`).
     """
@@ -264,7 +264,9 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
                              title=f"CenterSnap{'-R' if name == 'refined' else ''} on {cfg.name}/{split} ({len(files)} scenes)")
         fig.savefig(out_dir / f"ap_{name}.png", dpi=80, bbox_inches="tight")
         plt.close(fig)
-    table = metrics.results_table_markdown(out["direct"], out["refined"], title=f"Ours ({cfg.name} {split}, {len(files)} scenes)")
+    table = metrics.results_table_markdown(out["direct"], out["refined"], title=f"Ours ({cfg.name} {split}, {len(files)} scenes)",
+                                           refined_name="CenterSnap-R (ICP, shape fit)" if decoder is not None
+                                           else "CenterSnap-R (ICP)")
     table += "\n\n" + metrics.chamfer_table_markdown(
         cd_cls, title=f"Ours ({cfg.name} {split}), direct",
         extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None else None) + "\n"

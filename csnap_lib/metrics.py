@@ -627,10 +627,11 @@ def _fmt(x) -> str:
 
 
 def results_table_markdown(direct: Mapping, refined: Mapping | None = None,
-                           title: str = "Ours (course data)") -> str:
+                           title: str = "Ours (course data)", refined_name: str = "CenterSnap-R (ICP, shape fit)") -> str:
     """A markdown table in the layout of paper Table I: the paper's CAMERA25 rows and ours (notebook 09).
 
-    ``direct`` (and optionally ``refined``, after ICP) are :func:`summarize` dicts, in percent.
+    ``direct`` (and optionally ``refined``, after refinement, its row named ``refined_name``) are
+    :func:`summarize` dicts, in percent.
     """
     for name, d in (("direct", direct), ("refined", refined)):
         if d is not None:
@@ -642,7 +643,7 @@ def results_table_markdown(direct: Mapping, refined: Mapping | None = None,
             ("CenterSnap-R (paper, CAMERA25)", PAPER_TABLE1_CAMERA25["CenterSnap-R"]),
             (f"{title}: CenterSnap", direct)]
     if refined is not None:
-        rows.append((f"{title}: CenterSnap-R (ICP, shape fit)", refined))
+        rows.append((f"{title}: {refined_name}", refined))
     for name, d in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(d[k]) for k in TABLE1_KEYS) + " |")
     return "\n".join(lines)

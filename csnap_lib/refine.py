@@ -589,7 +589,8 @@ class ShapeFitResult:
     fitted metric scale (the inputs when the fit did not lower the cost: then ``accepted`` is False).
     ``cost_before`` / ``cost_after`` are the data cost (observed-to-model term plus free-space term, without
     the pull towards the predicted code) at the input and at the returned shape; ``n_observed`` counts the
-    observed points the fit used (fewer than ``min_points``: nothing fitted, the costs NaN), ``observed`` (n, 3)
+    observed points the fit used (fewer than ``min_points``, or ``iterations=0``: nothing fitted, the costs NaN),
+    ``observed`` (n, 3)
     those points in the canonical frame at the input scale (``R^T (q - t) / s``), to look at.
     """
 
@@ -637,7 +638,8 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
     The course's addition to CenterSnap-R: the network's shape code of a novel object is a guess from one image
     (its Chamfer distance is several times the auto-encoder's own), while the depth shows the visible side of
     the object. With the pose ``(R, t)`` fixed, ``iterations`` Adam steps (learning rate ``lr``) on the code
-    ``z`` and, with ``fit_scale``, a log-scale ``rho`` (at most ``max_scale_change`` either way) minimise
+    ``z`` and, with ``fit_scale``, a log-scale ``rho`` (the scale kept between ``1 / (1 + max_scale_change)``
+    and ``1 + max_scale_change`` times the input's) minimise
 
     - the mean of ``min(dist, trunc)^2 / trunc^2`` from every observed point (canonical frame; the pixels inside
       the posed box grown by ``margin``, not in ``exclude_mask``, less the table: within ``floor`` of the box's
@@ -658,6 +660,8 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
     points instead of 600: 2.00e-3 for 60 % more time; ``trunc`` 0.1: 2.26e-3; ``margin`` 1.3: 2.07e-3 and IOU50
     76.7 -> 74.5 (the shapes grow into the table and the neighbours), 1.1 leaves it at 76.7. With ``margin`` 1.1
     a shape or scale more than about 10 % too small cannot see its whole object: the network's are closer.
+    Taking the table's height from the observed points in a ring round the box's footprint instead of the box's
+    bottom (200 validation scenes): 1.97e-3 -> 2.00e-3, IOU75 50.9 -> 51.3 (not kept).
     """
     return fit_shapes(decoder, [code], [(R, t, s)], depth, K, exclude_masks=[exclude_mask], **params)[0]
 
@@ -730,7 +734,8 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     fx, fy, cx, cy = (float(Kc[0, 0]), float(Kc[1, 1]), float(Kc[0, 2]), float(Kc[1, 2]))
     h, w = d.shape
     zt0 = torch.from_numpy(z0[idx])  # (J, L)
-    norm = torch.from_numpy(np.maximum(np.mean(z0[idx].astype(np.float64) ** 2, axis=1), 1e-12).astype(np.float32))
+    # the pull's unit: the code's mean square (at least 1e-3, so that a code near zero is not frozen by it)
+    norm = torch.from_numpy(np.maximum(np.mean(z0[idx].astype(np.float64) ** 2, axis=1), 1e-3).astype(np.float32))
     lim = float(np.log1p(max_scale_change))
 
     def data_cost(zz, rr):  # (J, L), (J,) -> (J,) each object's cost
@@ -803,6 +808,13 @@ def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult, sha
         out["refine"] = result
         if shape is not None:
             out["shape_fit"] = shape
+            if shape.accepted and "size" in out:
+                out["size"] = (2.0 * np.abs(out["points_canon"]).max(axis=0)).astype(np.float64)
+        # the derived camera-frame fields a dict may carry follow the new pose (and shape)
+        if "points_cam" in out:
+            out["points_cam"] = geometry.canonical_to_camera(out["points_canon"], R, t, out["s"]).astype(np.float32)
+        if "box_cam" in out and "size" in out:
+            out["box_cam"] = geometry.canonical_to_camera(geometry.box_corners(out["size"]), R, t, out["s"])
         return out
     if dataclasses.is_dataclass(det) and not isinstance(det, type):
         names = {f.name for f in dataclasses.fields(det)}

@@ -415,7 +415,8 @@ def test_refine_detections_fits_shapes_with_a_real_decoder_untouched(scene):
     P = dec(torch.from_numpy(code)[None])[0].numpy()
     size = 2 * np.abs(P).max(axis=0)
     det = CodedDet(R, t, S, code, P, size, G.canonical_to_camera(P, R, t, S), G.canonical_to_camera(G.box_corners(size), R, t, S))
-    as_dict = {"R": R, "t": t, "s": S, "points_canon": P, "code": code, "class_id": 1}
+    as_dict = {"R": R, "t": t, "s": S, "points_canon": P, "code": code, "class_id": 1, "size": size,
+               "points_cam": det.points_cam}
     out = refine.refine_detections([det, as_dict], depth, K, exclude_others=False, shape_decoder=dec,
                                    shape_kwargs={"iterations": 80, "fit_scale": False, "reg": 0.0})
     fit = out[0].extras["shape_fit"]
@@ -428,6 +429,9 @@ def test_refine_detections_fits_shapes_with_a_real_decoder_untouched(scene):
                                atol=1e-5)
     np.testing.assert_allclose(out[0].box_cam, G.canonical_to_camera(G.box_corners(out[0].size), out[0].R, out[0].t,
                                                                      out[0].s), atol=1e-9)
+    d = out[1]  # a dict's derived fields follow too
+    np.testing.assert_allclose(d["size"], 2 * np.abs(d["points_canon"]).max(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(d["points_cam"], G.canonical_to_camera(d["points_canon"], d["R"], d["t"], d["s"]), atol=1e-5)
     # an auto-encoder is used through its decode, and its parameters get no gradient
     ae = PointCloudAE(latent_dim=8, n_out_points=256).eval()
     res = refine.fit_shape(ae, np.zeros(8, np.float32), R, t, S, depth, K, iterations=3, min_points=1)
