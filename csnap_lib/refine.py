@@ -653,13 +653,15 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
 
     The result is kept only when the data cost (the first two terms) went down. ``decoder`` is the shape
     auto-encoder (its ``decode`` is used) or any callable codes ``(B, L)`` -> points ``(B, P, 3)``; its
-    parameters are not changed and get no gradient. Measured on 40 validation scenes (course model, after the
-    pose refinement): Chamfer of the matched objects 2.48e-3 -> 1.96e-3 (laptops 5.2e-3 -> 3.2e-3, cameras
-    5.8e-3 -> 5.0e-3), scale error 5.1 % -> 4.9 %; without the scale 2.13e-3, with 60 steps 2.15e-3, with the
-    free-space weight 4 2.56e-3 (bowls grow into their opening), ``reg`` 0 to 0.3 within 0.01e-3; 1500 observed
-    points instead of 600: 2.00e-3 for 60 % more time; ``trunc`` 0.1: 2.26e-3; ``margin`` 1.3: 2.07e-3 and IOU50
-    76.7 -> 74.5 (the shapes grow into the table and the neighbours), 1.1 leaves it at 76.7. With ``margin`` 1.1
-    a shape or scale more than about 10 % too small cannot see its whole object: the network's are closer.
+    parameters are not changed and get no gradient. Measured on the 200 validation scenes (course model, after
+    the pose refinement, the matched objects): Chamfer 2.48e-3 -> 1.97e-3, lower for every class (laptops 5.21e-3
+    -> 3.43e-3, cameras 5.39e-3 -> 4.65e-3), 97 % of the fits accepted; without the scale 2.12e-3 (a shape fitted
+    at a wrong scale distorts to cover the points). On 40 of them (2.48e-3 -> 2.01e-3 with these defaults): 60
+    steps instead of 30 no better, the free-space weight 4 2.56e-3 (bowls grow into their opening), ``reg`` 0 to
+    0.3 within 0.01e-3, 1500 observed points instead of 600 2.00e-3 for 60 % more time, ``trunc`` 0.1 2.26e-3,
+    ``margin`` 1.3 2.07e-3 and IOU50 76.7 -> 74.5 (the shapes grow into the table and the neighbours; 1.1 leaves
+    it at 76.7). With ``margin`` 1.1 a shape or scale more than about 10 % too small cannot see its whole object:
+    the network's are closer (scale error 5 % on average).
     Taking the table's height from the observed points in a ring round the box's footprint instead of the box's
     bottom (200 validation scenes): 1.97e-3 -> 2.00e-3, IOU75 50.9 -> 51.3 (not kept).
     """
