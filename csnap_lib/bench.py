@@ -258,6 +258,53 @@ def bench_train(repeat: int = 10) -> dict:
             "train_scenes": source}
 
 
+def bench_refine(n_scenes: int = 20) -> dict:
+    """CenterSnap-R per object on the first ``n_scenes`` course test scenes with the course weights (notebook 09).
+
+    ``refine_pose_ms_per_object``: :func:`refine.refine_detections` without the shape fit (ICP, the yaw search
+    for cameras, laptops and mugs, the neighbours' boxes excluded); ``refine_shape_fit_ms_per_object``:
+    :func:`refine.fit_shapes` on those refined detections, one batch per image, and
+    ``refine_shape_fit_one_by_one_ms_per_object`` the same fits one :func:`refine.fit_shape` call at a time
+    (``refine_shape_fit_batch_speedup`` their ratio). Needs the cached course weights (``make weights``) and the
+    course test split; without them it reports what is missing.
+    """
+    import numpy as np
+
+    from csnap_lib import dataset, paths, refine, train
+    from csnap_lib.config import preset
+    from csnap_lib.inference import Predictor
+
+    cfg = preset("course")
+    test_dir = paths.split_dir("course", "test")
+    if not (train.net_weights_path(cfg).exists() and train.ae_weights_path(cfg).exists()) or not test_dir.is_dir():
+        return {"refine_skipped": "needs the course weights (make weights) and the course test split"}
+    predictor = Predictor.from_cache(cfg)
+    pose_s = batch_s = single_s = 0.0
+    n = 0
+    for f in sorted(test_dir.glob("scene_*.npz"))[:n_scenes]:
+        sc = dataset.load_scene(f)
+        dets = predictor(sc["rgb"], sc["depth"], sc["K"])
+        if not dets:
+            continue
+        t0 = time.perf_counter()
+        posed = refine.refine_detections(dets, sc["depth"], sc["K"])
+        pose_s += time.perf_counter() - t0
+        codes, poses = np.stack([d.code for d in posed]), [(d.R, d.t, d.s) for d in posed]
+        t0 = time.perf_counter()
+        refine.fit_shapes(predictor.autoencoder, codes, poses, sc["depth"], sc["K"])
+        batch_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for c, p in zip(codes, poses, strict=True):
+            refine.fit_shape(predictor.autoencoder, c, *p, sc["depth"], sc["K"])
+        single_s += time.perf_counter() - t0
+        n += len(dets)
+    n = max(n, 1)
+    return {"refine_objects": n, "refine_pose_ms_per_object": round(1e3 * pose_s / n, 1),
+            "refine_shape_fit_ms_per_object": round(1e3 * batch_s / n, 1),
+            "refine_shape_fit_one_by_one_ms_per_object": round(1e3 * single_s / n, 1),
+            "refine_shape_fit_batch_speedup": round(single_s / max(batch_s, 1e-9), 2)}
+
+
 # (insert new benchmark functions above this line)
 
 BENCHES: dict = {
@@ -265,6 +312,7 @@ BENCHES: dict = {
     "network": bench_network,
     "ae": bench_ae,
     "train": bench_train,
+    "refine": bench_refine,
     # (insert new registry entries above this line)
 }
 

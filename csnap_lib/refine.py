@@ -675,13 +675,16 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     """:func:`fit_shape` for several detections of one image at once: ``codes`` (B, L), ``poses`` B tuples
     ``(R, t, s)``, ``exclude_masks`` None or B masks (each None or (H, W) bool). The fits are independent (Adam
     works per element, and each object's cost depends on its own code and scale only); one batch shares the
-    decoder's calls (on 200 course validation scenes 103 ms per object against 178 one by one, the same
-    Chamfer distance; the gradient taken through each observed point's nearest decoded point alone, found
-    without gradient, halved that again: 66 against 138 ms on 20 scenes)."""
+    decoder's calls: ``python -m csnap_lib.bench --only refine`` measures 70-86 ms per object against 122-131 one
+    fit at a time (two runs, 20 course test scenes). The gradient is taken through each observed point's
+    nearest decoded point alone, found without gradient: the same gradient as through the full distance
+    matrix's minimum, for about half the time."""
     import torch
 
     fn = _decoder_fn(decoder)
     z0 = np.asarray(codes, dtype=np.float32)
+    if z0.size == 0 and len(poses) == 0:
+        z0 = z0.reshape(0, max(z0.shape[-1] if z0.ndim == 2 else 1, 1))  # no detections: nothing to fit
     if z0.ndim != 2 or z0.shape[1] == 0 or not np.all(np.isfinite(z0)):
         raise ValueError(f"fit_shape: codes must be finite (B, L) vectors, got shape {z0.shape}")
     if len(poses) != len(z0) or (exclude_masks is not None and len(exclude_masks) != len(z0)):

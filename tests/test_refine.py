@@ -454,5 +454,6 @@ def test_fit_shapes_in_one_batch_equal_one_at_a_time():
         np.testing.assert_allclose(a.code, b.code, atol=1e-5)
         assert a.s == pytest.approx(b.s, rel=1e-5) and a.n_observed == b.n_observed
     assert refine.fit_shapes(BoxDecoder(), np.zeros((0, 3), np.float32), [], depth, K) == []
+    assert refine.fit_shapes(BoxDecoder(), [], [], depth, K) == []
     with pytest.raises(ValueError, match="as many poses"):
         refine.fit_shapes(BoxDecoder(), codes, poses[:2], depth, K)
