@@ -438,6 +438,26 @@ def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- boxes
+def to_unit_diagonal(points, recentre: bool = False) -> np.ndarray:
+    """Canonical clouds ``(..., P, 3)`` scaled to unit bounding-box diagonal, the convention of the canonical
+    frame (notebook 02); with ``recentre`` also moved so that their bounding box is centred on the origin.
+
+    A decoded cloud comes out a little smaller than its shape (the Chamfer loss pulls its points inside the
+    surface, so the extreme corners are thinly covered): the course network's decoded clouds of 40 validation
+    scenes' objects have a mean diagonal of 0.967 (notebook 08). A cloud with no extent raises ``ValueError``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim < 2 or p.shape[-1] != 3 or p.shape[-2] < 1 or not np.all(np.isfinite(p)):
+        raise ValueError(f"to_unit_diagonal: points must be finite (..., P, 3), got shape {p.shape}")
+    lo, hi = p.min(axis=-2, keepdims=True), p.max(axis=-2, keepdims=True)
+    diag = np.linalg.norm(hi - lo, axis=-1, keepdims=True)  # (..., 1, 1)
+    if np.any(diag <= 1e-9):
+        raise ValueError("to_unit_diagonal: a cloud has no extent (all its points coincide)")
+    if recentre:
+        p = p - (lo + hi) / 2.0
+    return (p / diag).astype(np.asarray(points).dtype if np.asarray(points).dtype.kind == "f" else np.float64)
+
+
 def box_corners(size) -> np.ndarray:
     """The 8 corners (8, 3) of an axis-aligned box of extents ``size`` (3,) centred at the origin."""
     size = _as_array(size, "size", (3,))

@@ -425,11 +425,17 @@ class Predictor:
     always with ``"regressed"``, the rotation read from the 9 rotation channels stays as it is (the paper, with
     ``rotation="svd"``). Each such detection's ``extras`` hold ``facing_deg`` and ``facing_confidence`` of the
     bins, ``facing_used`` (turned or not) and ``R_regressed``.
+
+    ``unit_diagonal`` (default True): each decoded cloud is scaled to unit bounding-box diagonal
+    (:func:`geometry.to_unit_diagonal`), the convention of the canonical frame and of the predicted scale ``s``
+    (the metric diagonal); the decoder's clouds come out a mean 3.3 % small. Measured on the 200 validation
+    scenes (direct): Chamfer 2.48e-3 -> 2.38e-3, IOU50 69.1 -> 68.7, IOU75 31.2 -> 31.5, the pose columns
+    unchanged; with the box recentred on the origin too 2.46e-3 (not kept).
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
                  translation: str = "peak", facing: str = "combined", facing_min_confidence: float = 0.5,
-                 rotation: str = "up_first"):
+                 rotation: str = "up_first", unit_diagonal: bool = True):
         from csnap_lib.models.centersnap import default_device, inference_model
 
         if translation not in TRANSLATION_MODES:
@@ -442,6 +448,7 @@ class Predictor:
             raise ValueError(f"facing_min_confidence must be in [0, 1], got {facing_min_confidence}")
         self.translation, self.facing, self.rotation = translation, facing, rotation
         self.facing_min_confidence = float(facing_min_confidence)
+        self.unit_diagonal = bool(unit_diagonal)
 
         self.device = torch.device(device) if device is not None else default_device()
         self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
@@ -543,6 +550,8 @@ class Predictor:
             idx = np.flatnonzero(turned)
             R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
+        if self.unit_diagonal and len(pts):
+            pts = geometry.to_unit_diagonal(pts)
         dets = []
         for k, (row, col, score) in enumerate(peaks):
             sk = float(max(s[k], 1e-4))

@@ -671,14 +671,16 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
 def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 30, lr: float = 0.02,
                reg: float = 0.1, trunc: float = 0.05, free_space_weight: float = 1.0, free_space_tol: float = 0.01,
                fit_scale: bool = True, max_scale_change: float = 0.2, margin: float = 1.1, floor: float = 0.02,
-               max_points: int = 600, min_points: int = 30) -> list[ShapeFitResult]:
+               max_points: int = 600, min_points: int = 30, unit_diagonal: bool = True) -> list[ShapeFitResult]:
     """:func:`fit_shape` for several detections of one image at once: ``codes`` (B, L), ``poses`` B tuples
     ``(R, t, s)``, ``exclude_masks`` None or B masks (each None or (H, W) bool). The fits are independent (Adam
     works per element, and each object's cost depends on its own code and scale only); one batch shares the
     decoder's calls: ``python -m csnap_lib.bench --only refine`` measures 70-86 ms per object against 122-131 one
     fit at a time (two runs, 20 course test scenes). The gradient is taken through each observed point's
     nearest decoded point alone, found without gradient: the same gradient as through the full distance
-    matrix's minimum, for about half the time."""
+    matrix's minimum, for about half the time. With ``unit_diagonal`` an accepted fit's points are scaled to unit
+    bounding-box diagonal (the canonical convention, as ``Predictor(unit_diagonal=True)`` does) and the factor
+    folded into its ``s``, so that the posed cloud stays the one fitted."""
     import torch
 
     fn = _decoder_fn(decoder)
@@ -783,8 +785,12 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     for j, b in enumerate(idx):
         bf, af = float(before[j]), float(after[j])
         if af < bf:
-            results[b] = ShapeFitResult(z[j].detach().numpy().astype(np.float32), pts[j].astype(np.float32),
-                                        ss[b] * float(torch.exp(rho[j].detach())), bf, af, len(obs[b]), True, obs[b])
+            pj, sj = pts[j].astype(np.float64), ss[b] * float(torch.exp(rho[j].detach()))
+            if unit_diagonal:
+                diag = float(np.linalg.norm(pj.max(axis=0) - pj.min(axis=0)))
+                pj, sj = geometry.to_unit_diagonal(pj), sj * diag
+            results[b] = ShapeFitResult(z[j].detach().numpy().astype(np.float32), pj.astype(np.float32), sj, bf, af,
+                                        len(obs[b]), True, obs[b])
         else:
             results[b] = dataclasses.replace(results[b], cost_before=bf, cost_after=bf)
     return results

@@ -189,3 +189,19 @@ def test_with_facing_angle_turns_about_the_up_axis_only():
     with pytest.raises(ValueError, match="disagree"):
         g.with_facing_angle(Rs, ts[:4], angles)
     assert set(g.FACING_CLASS_IDS).isdisjoint(g.SYMMETRIC_CLASS_IDS) and len(g.FACING_CLASS_IDS) == 3
+
+
+def test_to_unit_diagonal():
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-0.3, 0.2, size=(2, 50, 3))
+    U = g.to_unit_diagonal(P)
+    assert U.shape == P.shape
+    np.testing.assert_allclose(np.linalg.norm(U.max(axis=1) - U.min(axis=1), axis=-1), 1.0)
+    np.testing.assert_allclose(U[0] * np.linalg.norm(np.ptp(P[0], axis=0)), P[0])  # a scaling about the origin
+    C = g.to_unit_diagonal(P[0], recentre=True)
+    np.testing.assert_allclose((C.max(axis=0) + C.min(axis=0)) / 2, 0.0, atol=1e-12)
+    assert g.to_unit_diagonal(P.astype(np.float32)).dtype == np.float32
+    with pytest.raises(ValueError, match="no extent"):
+        g.to_unit_diagonal(np.ones((4, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        g.to_unit_diagonal(np.zeros((4, 2)))

@@ -218,3 +218,19 @@ def test_the_facing_bins_turn_a_camera_about_its_up_axis():
         inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, facing="both")
     with pytest.raises(ValueError, match="facing_min_confidence"):
         inference.Predictor(CenterSnap(CFG), build_autoencoder(CFG.ae), CFG, facing_min_confidence=1.5)
+
+
+def test_decoded_shapes_are_unit_diagonal_unless_asked_not_to():
+    rgb, depth = _rgbd()
+    K = geometry.intrinsics(160, 120)
+    pred = _planted_predictor(peak_cell=(7, 9))
+    assert pred.unit_diagonal  # the default
+    unit = inference.predict(rgb, depth, K, predictor=pred)[0]
+    pred.unit_diagonal = False
+    raw = inference.predict(rgb, depth, K, predictor=pred)[0]
+    assert np.linalg.norm(np.ptp(unit.points_canon, axis=0)) == pytest.approx(1.0, abs=1e-5)
+    diag = np.linalg.norm(np.ptp(raw.points_canon, axis=0))
+    np.testing.assert_allclose(unit.points_canon * diag, raw.points_canon, atol=1e-5)  # the same cloud, scaled
+    np.testing.assert_allclose(unit.size, 2 * np.abs(unit.points_canon).max(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(unit.points_cam, geometry.canonical_to_camera(unit.points_canon, unit.R, unit.t, unit.s),
+                               atol=1e-5)

@@ -345,7 +345,7 @@ def test_fit_shape_recovers_the_box_it_sees(scene):
     wrong = np.log([1.2, 0.85, 1.15]).astype(np.float32)
     # a box 15 % too small needs a crop wider than the default 1.1 times the box to see the whole object
     res = refine.fit_shape(BoxDecoder(), wrong, R, t, S, depth, K, iterations=80, fit_scale=False, reg=0.0,
-                           margin=1.3)
+                           margin=1.3, unit_diagonal=False)
     assert res.accepted and res.cost_after < 0.5 * res.cost_before and res.n_observed >= 30
     before = np.abs(np.exp(wrong) - 1).max()
     after = np.abs(fitted_extents(res) / EXTENTS - 1).max()
@@ -360,7 +360,7 @@ def test_fit_shape_fits_the_scale(scene):
                            reg=10.0, margin=1.3)  # the code held near the (right) shape: the scale has to move
     assert res.accepted and abs(res.s / S - 1) < 0.04, res.s / S
     capped = refine.fit_shape(BoxDecoder(), np.zeros(3, np.float32), R, t, 0.9 * S, depth, K, iterations=80,
-                              reg=10.0, max_scale_change=0.05, margin=1.2)
+                              reg=10.0, max_scale_change=0.05, margin=1.2, unit_diagonal=False)
     assert capped.accepted and abs(capped.s / (0.9 * S * 1.05) - 1) < 1e-5, capped.s / S  # grows up to the cap
 
 
@@ -418,7 +418,7 @@ def test_refine_detections_fits_shapes_with_a_real_decoder_untouched(scene):
     as_dict = {"R": R, "t": t, "s": S, "points_canon": P, "code": code, "class_id": 1, "size": size,
                "points_cam": det.points_cam}
     out = refine.refine_detections([det, as_dict], depth, K, exclude_others=False, shape_decoder=dec,
-                                   shape_kwargs={"iterations": 80, "fit_scale": False, "reg": 0.0})
+                                   shape_kwargs={"iterations": 80, "fit_scale": False, "reg": 0.0, "unit_diagonal": False})
     fit = out[0].extras["shape_fit"]
     assert fit.accepted and out[1]["shape_fit"].accepted and det.extras == {}  # the input is untouched
     assert np.array_equal(out[0].code, fit.code) and np.array_equal(out[0].points_canon, fit.points_canon)
@@ -457,3 +457,14 @@ def test_fit_shapes_in_one_batch_equal_one_at_a_time():
     assert refine.fit_shapes(BoxDecoder(), [], [], depth, K) == []
     with pytest.raises(ValueError, match="as many poses"):
         refine.fit_shapes(BoxDecoder(), codes, poses[:2], depth, K)
+
+
+def test_fit_shape_unit_diagonal_keeps_the_posed_cloud(scene):
+    T_cw, R, t, depth, _ = scene
+    wrong = np.log([1.1, 0.9, 1.1]).astype(np.float32)
+    raw = refine.fit_shape(BoxDecoder(), wrong, R, t, S, depth, K, unit_diagonal=False)
+    unit = refine.fit_shape(BoxDecoder(), wrong, R, t, S, depth, K)
+    assert raw.accepted and unit.accepted and np.array_equal(raw.code, unit.code)
+    assert np.linalg.norm(np.ptp(unit.points_canon, axis=0)) == pytest.approx(1.0, abs=1e-6)
+    assert abs(np.linalg.norm(np.ptp(raw.points_canon, axis=0)) - 1.0) > 1e-3  # the raw fit is not unit-diagonal
+    np.testing.assert_allclose(unit.s * unit.points_canon, raw.s * raw.points_canon, atol=1e-6)  # same metric cloud
