@@ -89,13 +89,16 @@ def _check_depth_k(depth, K, where: str) -> tuple[np.ndarray, np.ndarray]:
     return d, K
 
 
-def _backproject_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Every pixel lifted to the camera frame (H, W, 3); missing depth gives z = 0."""
+def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarray:
+    """Every pixel lifted to the camera frame (H, W, 3); missing depth gives z = 0. With ``rect`` =
+    ``(v0, v1, u0, u1)`` only that rectangle of the image, (v1 - v0, u1 - u0, 3)."""
     h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)  # (H, W) each
-    x = (u - K[0, 2]) / K[0, 0] * depth
-    y = (v - K[1, 2]) / K[1, 1] * depth
-    return np.stack([x, y, depth], axis=-1)  # (H, W, 3)
+    v0, v1, u0, u1 = (0, h, 0, w) if rect is None else rect
+    crop = depth[v0:v1, u0:u1]
+    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # pixel coordinates, each (v1 - v0, u1 - u0)
+    x = (u - K[0, 2]) / K[0, 0] * crop
+    y = (v - K[1, 2]) / K[1, 1] * crop
+    return np.stack([x, y, crop], axis=-1)
 
 
 def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
@@ -263,9 +266,7 @@ def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist:
     v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
     if v1 <= v0 or u1 <= u0:
         return None
-    crop = d[v0:v1, u0:u1]
-    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # (h, w) pixel coordinates of the crop
-    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)  # (h, w, 3)
+    pts = _backproject_image(d, K, (v0, v1, u0, u1))  # (h, w, 3) the crop in the camera frame
     pad = 1  # normals need one pixel of context around the crop
     pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
     K_pad = K.copy()
@@ -590,8 +591,7 @@ class ShapeFitResult:
     ``cost_before`` / ``cost_after`` are the data cost (observed-to-model term plus free-space term, without
     the pull towards the predicted code) at the input and at the returned shape; ``n_observed`` counts the
     observed points the fit used (fewer than ``min_points``, or ``iterations=0``: nothing fitted, the costs NaN),
-    ``observed`` (n, 3)
-    those points in the canonical frame at the input scale (``R^T (q - t) / s``), to look at.
+    ``observed`` (n, 3) those points in the canonical frame at the input scale (``R^T (q - t) / s``), to look at.
     """
 
     code: np.ndarray
@@ -620,10 +620,7 @@ def _shape_observation(P, R, t, s, d, K, valid, margin: float, floor: float, max
     v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
     if v1 <= v0 or u1 <= u0:
         return np.zeros((0, 3))
-    crop = d[v0:v1, u0:u1]
-    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-    pts = np.stack([(uu - K[0, 2]) / K[0, 0] * crop, (vv - K[1, 2]) / K[1, 1] * crop, crop], axis=-1)
-    Q = pts[valid[v0:v1, u0:u1]]  # (n, 3) camera frame
+    Q = _backproject_image(d, K, (v0, v1, u0, u1))[valid[v0:v1, u0:u1]]  # (n, 3) camera frame
     Qc = (Q - t) @ R / s  # canonical frame, p_c = R^T (q - t) / s
     keep = np.all(np.abs(Qc - centre / s) <= half / s, axis=1) & (Qc[:, 1] > P[:, 1].min() + floor)
     Qc = Qc[keep]
@@ -654,7 +651,7 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
     The result is kept only when the data cost (the first two terms) went down. ``decoder`` is the shape
     auto-encoder (its ``decode`` is used) or any callable codes ``(B, L)`` -> points ``(B, P, 3)``; its
     parameters are not changed and get no gradient. Measured on the 200 validation scenes (course model, after
-    the pose refinement, the matched objects): Chamfer 2.48e-3 -> 1.97e-3, lower for every class (laptops 5.21e-3
+    the pose refinement, the matched objects, with the clouds as decoded, ``unit_diagonal=False``): Chamfer 2.48e-3 -> 1.97e-3, lower for every class (laptops 5.21e-3
     -> 3.43e-3, cameras 5.39e-3 -> 4.65e-3), 97 % of the fits accepted; without the scale 2.12e-3 (a shape fitted
     at a wrong scale distorts to cover the points). On 40 of them (2.48e-3 -> 2.01e-3 with these defaults): 60
     steps instead of 30 no better, the free-space weight 4 2.56e-3 (bowls grow into their opening), ``reg`` 0 to
