@@ -430,7 +430,8 @@ class Predictor:
     (:func:`geometry.to_unit_diagonal`), the convention of the canonical frame and of the predicted scale ``s``
     (the metric diagonal); the decoder's clouds come out a mean 3.3 % small. Measured on the 200 validation
     scenes (direct): Chamfer 2.48e-3 -> 2.38e-3, IOU50 69.1 -> 68.7, IOU75 31.2 -> 31.5, the pose columns
-    unchanged; with the box recentred on the origin too 2.46e-3 (not kept).
+    unchanged; with the box recentred on the origin too 2.46e-3 (not kept). Each detection's
+    ``extras["decoded_diagonal"]`` keeps the decoded cloud's diagonal, which the refinement's ICP uses.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
@@ -550,12 +551,15 @@ class Predictor:
             idx = np.flatnonzero(turned)
             R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
+        decoded_diag = np.linalg.norm(pts.max(axis=1) - pts.min(axis=1), axis=-1) if len(pts) else np.zeros(0)
         if self.unit_diagonal and len(pts):
             pts = geometry.to_unit_diagonal(pts)
         dets = []
         for k, (row, col, score) in enumerate(peaks):
             sk = float(max(s[k], 1e-4))
             extras = {"cell": (int(row), int(col))}
+            if self.unit_diagonal:  # the refinement's ICP fits the cloud as decoded (refine.refine_detections)
+                extras["decoded_diagonal"] = float(decoded_diag[k])
             if face is not None and int(cls[k]) in geometry.FACING_CLASS_IDS:
                 extras.update(facing_deg=float(face[k]), facing_confidence=float(face_p[k]),
                               R_regressed=R_regressed[k].astype(np.float64), facing_used=bool(turned[k]))

@@ -862,7 +862,12 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
     ``code``); an accepted fit replaces ``code``, ``points_canon`` and ``s`` (and a Detection's ``size``,
     ``points_cam``, ``box_cam``), and the :class:`ShapeFitResult` is kept under ``"shape_fit"`` (a dict) or
     ``extras["shape_fit"]`` (a Detection). ``kwargs`` go to :func:`refine_pose`. With ``return_results`` returns
-    ``(copies, results)``.
+    ``(copies, results)``. A detection whose ``extras`` hold ``decoded_diagonal`` (``Predictor(unit_diagonal=True)``
+    scaled its decoded cloud to unit diagonal) has its pose fitted with the cloud as decoded, scaled back by
+    that diagonal: the decoded faces sit about right and only the extreme corners are thin, so the cloud scaled
+    to the corners has its faces about 3 % too far out. On 100 validation scenes (refinement without the shape
+    fit), the unit-diagonal cloud -> the cloud as decoded: IOU50 67.1 -> 71.1, 5°5cm 53.9 -> 56.2, 10°10cm 64.4
+    -> 69.0, 5°2cm 46.6 -> 45.6.
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
     poses = []
@@ -873,6 +878,8 @@ def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = 
         P = np.asarray(_get(det, "points_canon"), dtype=np.float64)
         if P.ndim != 2 or P.shape[1:] != (3,) or len(P) < 3:
             raise ValueError(f"refine_detections: points_canon must be (P, 3) with P >= 3, got {P.shape}")
+        extras = det.get("extras", {}) if isinstance(det, Mapping) else getattr(det, "extras", {})
+        P = P * float((extras or {}).get("decoded_diagonal", 1.0))  # the ICP fits the cloud as decoded
         poses.append((R, np.asarray(_get(det, "t"), dtype=np.float64).reshape(-1), float(_get(det, "s")), P))
 
     inside = []

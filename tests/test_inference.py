@@ -231,6 +231,7 @@ def test_decoded_shapes_are_unit_diagonal_unless_asked_not_to():
     assert np.linalg.norm(np.ptp(unit.points_canon, axis=0)) == pytest.approx(1.0, abs=1e-5)
     diag = np.linalg.norm(np.ptp(raw.points_canon, axis=0))
     np.testing.assert_allclose(unit.points_canon * diag, raw.points_canon, atol=1e-5)  # the same cloud, scaled
+    assert unit.extras["decoded_diagonal"] == pytest.approx(diag, rel=1e-6) and "decoded_diagonal" not in raw.extras
     np.testing.assert_allclose(unit.size, 2 * np.abs(unit.points_canon).max(axis=0), rtol=1e-6)
     np.testing.assert_allclose(unit.points_cam, geometry.canonical_to_camera(unit.points_canon, unit.R, unit.t, unit.s),
                                atol=1e-5)

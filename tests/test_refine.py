@@ -468,3 +468,17 @@ def test_fit_shape_unit_diagonal_keeps_the_posed_cloud(scene):
     assert np.linalg.norm(np.ptp(unit.points_canon, axis=0)) == pytest.approx(1.0, abs=1e-6)
     assert abs(np.linalg.norm(np.ptp(raw.points_canon, axis=0)) - 1.0) > 1e-3  # the raw fit is not unit-diagonal
     np.testing.assert_allclose(unit.s * unit.points_canon, raw.s * raw.points_canon, atol=1e-6)  # same metric cloud
+
+
+def test_refine_detections_fits_the_pose_with_the_cloud_as_decoded(scene):
+    # a unit-diagonal cloud 10 % larger than the object, whose decoded cloud (diagonal 1/1.1) is the object's
+    T_cw, R, t, depth, P = scene
+    rng = np.random.default_rng(12)
+    R0, t0 = perturb(R, t, rng, deg=2.0, cm=1.0)
+    told = Det(R0, t0, S, 1.1 * P)
+    told.extras = {"decoded_diagonal": 1 / 1.1}  # as Predictor(unit_diagonal=True) records it
+    right = refine.refine_detections([Det(R0, t0, S, P)], depth, K, exclude_others=False, yaw_search_classes=())[0]
+    out = refine.refine_detections([told], depth, K, exclude_others=False, yaw_search_classes=())[0]
+    np.testing.assert_allclose(out.R, right.R, atol=1e-9)
+    np.testing.assert_allclose(out.t, right.t, atol=1e-9)
+    assert np.array_equal(out.points_canon, told.points_canon)  # the reported cloud stays as it was
