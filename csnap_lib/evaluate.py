@@ -169,10 +169,6 @@ def default_out_dir(cfg: Config, split: str) -> Path:
     return REPO_ROOT / "results" / f"{cfg.name}_{split}"
 
 
-def _get_field(det, key: str, default=None):
-    return det.get(key, default) if isinstance(det, dict) else getattr(det, key, default)
-
-
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
                      max_scenes: int | None = None, predictor=None, fit_shapes: bool = True) -> dict:
     """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebook 09).
@@ -225,10 +221,9 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
             canon_pred.append(dets[k].points_canon)
             canon_gt.append(true)
             cam_pred.append(dets[k].points_cam)
-            canon_ref.append(_get_field(ref[k], "points_canon"))
-            cam_ref.append(canonical_to_camera(_get_field(ref[k], "points_canon"), _get_field(ref[k], "R"),
-                                               _get_field(ref[k], "t"), _get_field(ref[k], "s")))
-            fit = ref[k].get("shape_fit") if isinstance(ref[k], dict) else getattr(ref[k], "extras", {}).get("shape_fit")
+            canon_ref.append(ref[k].points_canon)
+            cam_ref.append(ref[k].points_cam)  # refine_detections keeps it in step with the refined pose and shape
+            fit = ref[k].extras.get("shape_fit")
             n_fitted += int(fit is not None and fit.accepted)
             cam_gt.append(canonical_to_camera(true, T[:3, :3], T[:3, 3], scene["scales"][i]))
             chamfer_cls.append(cid)
