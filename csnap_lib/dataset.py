@@ -7,8 +7,10 @@ Generate a split::
 
 writes ``scene_00000.npz ...`` and ``manifest.json``. The same arguments give byte-identical files (scene
 ``i`` depends only on ``(seed, i)``), each file is written atomically, and a rerun after an interruption
-skips the finished scenes. ``--shard K/N`` generates only the indices ``i`` with ``i % N == K - 1``, so N
-machines can share a split and the union of their folders equals the single-machine result.
+skips the finished scenes. The manifest records what the scenes depend on (``split_parameters``), and a
+rerun in a folder whose scenes were generated with other parameters regenerates them. ``--shard K/N``
+generates only the indices ``i`` with ``i % N == K - 1``, so N machines can share a split and the union of
+their folders equals the single-machine result.
 
 Each scene file is an ``.npz`` holding at least (exact names, read by other tools):
 
@@ -298,8 +300,35 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
         raise ValueError(f"n must be >= 0, got {n}")
     k, num = parse_shard(shard)
     out = paths.ensure_dir(Path(out))
-    todo = [i for i in range(n) if i % num == k - 1 and not scene_path(out, i).exists()]
+    params = split_parameters(cfg, split, seed)
+    changed = _stale_parameters(out, params)
+    if changed is not None:
+        stale = sorted(out.glob("scene_*.npz"))
+        print(f"{out}: regenerating its {len(stale)} scenes, generated with other parameters ({changed})")
+        for p in stale:
+            p.unlink()
     mine = sum(1 for i in range(n) if i % num == k - 1)
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "generator_version": shapes.GENERATOR_VERSION,
+        "preset": preset_name,
+        "split": split,
+        "seed": int(seed),
+        "n": int(n),
+        "shard": f"{k}/{num}",
+        "count": mine,
+        "width": cfg.render.width,
+        "height": cfg.render.height,
+        "K": geometry.intrinsics(cfg.render.width, cfg.render.height).tolist(),
+        "split_parameters": params,
+        "parameters": {"shapes": cfg.to_dict()["shapes"], "data": cfg.to_dict()["data"],
+                       "instances_per_class": params["instances_per_class"],
+                       "metric_extent_range": params["metric_extent_range"]},
+    }
+    # written first, so that an interrupted run leaves a folder that says what its scenes are
+    with atomic_write(out / "manifest.json", "w") as f:
+        json.dump(manifest, f, indent=2)
+    todo = [i for i in range(n) if i % num == k - 1 and not scene_path(out, i).exists()]
     if todo:
         store = str(instance_store(cfg, split, progress=progress))
         bar = tqdm(total=len(todo), desc=f"{preset_name}/{split}", unit="scene", disable=not progress)
@@ -315,25 +344,58 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
                 for _ in pool.imap_unordered(_worker_make, todo, chunksize=4):
                     bar.update()
         bar.close()
-    manifest = {
+    return manifest
+
+
+def split_parameters(cfg: Config, split: str, seed: int) -> dict:
+    """Everything a split's scenes depend on besides their number (written to its manifest, notebook 03).
+
+    :func:`generate` compares it with the manifest of a folder it resumes: scenes generated with other
+    parameters (an older generator, another image size, seed or instance pool) are regenerated, not mixed in.
+    """
+    cats, distractors = instance_seeds(cfg, split)
+    return json.loads(json.dumps({
         "format_version": FORMAT_VERSION,
         "generator_version": shapes.GENERATOR_VERSION,
-        "preset": preset_name,
         "split": split,
         "seed": int(seed),
-        "n": int(n),
-        "shard": f"{k}/{num}",
-        "count": mine,
-        "width": cfg.render.width,
-        "height": cfg.render.height,
-        "K": geometry.intrinsics(cfg.render.width, cfg.render.height).tolist(),
-        "parameters": {"shapes": cfg.to_dict()["shapes"], "data": cfg.to_dict()["data"],
-                       "instances_per_class": len(instance_seeds(cfg, split)[0][1]),
-                       "metric_extent_range": {str(c): r for c, r in scenes.METRIC_EXTENT_RANGE.items()}},
-    }
-    with atomic_write(out / "manifest.json", "w") as f:
-        json.dump(manifest, f, indent=2)
-    return manifest
+        "width": int(cfg.render.width),
+        "height": int(cfg.render.height),
+        "instances_per_class": len(next(iter(cats.values()))),
+        "distractor_instances": len(distractors),
+        "min_objects": int(cfg.data.min_objects),
+        "max_objects": int(cfg.data.max_objects),
+        "p_distractor": float(cfg.data.p_distractor),
+        "metric_extent_range": {str(c): r for c, r in scenes.METRIC_EXTENT_RANGE.items()},
+    }))
+
+
+def _manifest_parameters(m: dict) -> dict:
+    """:func:`split_parameters` as recorded by a manifest (rebuilt for manifests written before it existed,
+    whose splits all drew from the distractor pools of :data:`N_DISTRACTORS`)."""
+    if "split_parameters" in m:
+        return m["split_parameters"]
+    p, d = m.get("parameters", {}), m.get("parameters", {}).get("data", {})
+    return {"format_version": m.get("format_version"), "generator_version": m.get("generator_version"),
+            "split": m.get("split"), "seed": m.get("seed"), "width": m.get("width"), "height": m.get("height"),
+            "instances_per_class": p.get("instances_per_class"),
+            "distractor_instances": N_DISTRACTORS.get(m.get("split")),
+            "min_objects": d.get("min_objects"), "max_objects": d.get("max_objects"),
+            "p_distractor": d.get("p_distractor"), "metric_extent_range": p.get("metric_extent_range")}
+
+
+def _stale_parameters(out: Path, params: dict) -> str | None:
+    """``None`` when ``out`` holds no manifest or one of these parameters; else what differs, in words."""
+    path = out / "manifest.json"
+    if not path.exists():
+        return None
+    try:
+        old = _manifest_parameters(json.loads(path.read_text()))
+    except (ValueError, AttributeError) as exc:
+        return f"unreadable manifest: {exc}"
+    diff = [f"{k} {old.get(k)!r} -> {v!r}" if k != "metric_extent_range" else "metric_extent_range"
+            for k, v in params.items() if old.get(k) != v]
+    return ", ".join(diff) or None
 
 
 def split_seed(cfg: Config, split: str) -> int:

@@ -62,6 +62,40 @@ def test_manifest(tiny_split):
     assert m["preset"] == "tiny" and m["split"] == "train" and m["count"] == 6 and m["seed"] == 0
     assert np.allclose(m["K"], geometry.intrinsics(160, 120))
     assert "generator_version" in m and "parameters" in m
+    assert m["split_parameters"] == dataset.split_parameters(CFG, "train", 0)
+    assert m["split_parameters"]["distractor_instances"] == dataset.N_DISTRACTORS["train"] == 6
+
+
+def test_a_folder_of_other_parameters_is_regenerated_a_matching_one_resumed(tmp_path, capsys):
+    out = tmp_path / "stale"
+    dataset.generate("tiny", "train", 2, 0, out, progress=False)
+    first = {i: dataset.scene_path(out, i).stat().st_mtime_ns for i in range(2)}
+    manifest = out / "manifest.json"
+    m = json.loads(manifest.read_text())
+    # a manifest written before split_parameters existed, with the same parameters: resumed, nothing rewritten
+    legacy = {k: v for k, v in m.items() if k != "split_parameters"}
+    manifest.write_text(json.dumps(legacy))
+    dataset.generate("tiny", "train", 2, 0, out, progress=False)
+    assert {i: dataset.scene_path(out, i).stat().st_mtime_ns for i in range(2)} == first
+    assert "regenerating" not in capsys.readouterr().out
+    # scenes drawn from another distractor pool: regenerated (and byte-identical to a fresh run), not mixed in
+    m["split_parameters"]["distractor_instances"] = 200
+    manifest.write_text(json.dumps(m))
+    dataset.generate("tiny", "train", 2, 0, out, progress=False)
+    assert "generated with other parameters (distractor_instances 200 -> 6)" in capsys.readouterr().out
+    for i in range(2):
+        assert dataset.scene_path(out, i).stat().st_mtime_ns != first[i]
+    assert json.loads(manifest.read_text())["split_parameters"] == dataset.split_parameters(CFG, "train", 0)
+    fresh = tmp_path / "fresh"
+    dataset.generate("tiny", "train", 2, 0, fresh, progress=False)
+    for i in range(2):
+        assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(fresh, i))
+    # an unreadable manifest counts as other parameters too; another seed as well
+    manifest.write_text("{not json")
+    dataset.generate("tiny", "train", 1, 0, out, progress=False)
+    assert "(unreadable manifest: " in capsys.readouterr().out
+    dataset.generate("tiny", "train", 1, 5, out, progress=False)
+    assert "seed 0 -> 5" in capsys.readouterr().out
 
 
 def test_resume_skips_finished_and_shards_union(tiny_split, tmp_path):
@@ -108,10 +142,11 @@ def test_ground_truth_is_consistent_with_pixels(tiny_split):
 
 
 def test_test_split_uses_only_novel_instances():
-    train, _ = dataset.instance_seeds(CFG, "train")
-    test, _ = dataset.instance_seeds(CFG, "test")
+    train, train_d = dataset.instance_seeds(CFG, "train")
+    test, test_d = dataset.instance_seeds(CFG, "test")
     for cid in train:
         assert not set(train[cid]) & set(test[cid])
+    assert not set(train_d) & set(test_d)
 
 
 def test_loader_errors_on_corrupted_and_truncated_files(tiny_split, tmp_path):
