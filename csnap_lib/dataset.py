@@ -289,7 +289,10 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
              shard: str | None = None, progress: bool = True) -> dict:
     """Generate scenes ``0..n-1`` (or one shard of them) into ``out``; returns the manifest (notebook 03).
 
-    Finished files are skipped, so an interrupted run resumes where it stopped.
+    Finished files are skipped, so an interrupted run resumes where it stopped. A folder whose manifest records
+    other generation settings (:func:`split_parameters`) has its scenes deleted and regenerated; a folder of
+    another split, or with an unreadable manifest, or with scenes of another image size but no manifest, raises
+    a ``ValueError`` instead (its files are left alone).
     """
     from tqdm.auto import tqdm
 
@@ -304,9 +307,10 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
     changed = _stale_parameters(out, params)
     if changed is not None:
         stale = sorted(out.glob("scene_*.npz"))
-        print(f"{out}: regenerating its {len(stale)} scenes, generated with other parameters ({changed})")
+        print(f"{out}: its {len(stale)} scenes were generated with other settings ({changed}); deleting them and "
+              f"generating the split again")
         for p in stale:
-            p.unlink()
+            p.unlink(missing_ok=True)  # another process regenerating the same folder may have been first
     mine = sum(1 for i in range(n) if i % num == k - 1)
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -348,10 +352,12 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
 
 
 def split_parameters(cfg: Config, split: str, seed: int) -> dict:
-    """Everything a split's scenes depend on besides their number (written to its manifest, notebook 03).
+    """The settings a split's scenes are generated with, besides their number (in its manifest; notebook 03).
 
-    :func:`generate` compares it with the manifest of a folder it resumes: scenes generated with other
-    parameters (an older generator, another image size, seed or instance pool) are regenerated, not mixed in.
+    Format and generator versions, split, seed, image size, instance pools, objects per scene, the chance of a
+    distractor and the metric size ranges. :func:`generate` compares them with the manifest of a folder it
+    resumes, so that scenes generated with other settings are regenerated, not mixed in. A change of the
+    scene or render code itself is seen only where it comes with a new ``shapes.GENERATOR_VERSION``.
     """
     cats, distractors = instance_seeds(cfg, split)
     return json.loads(json.dumps({
@@ -374,8 +380,11 @@ def _manifest_parameters(m: dict) -> dict:
     """:func:`split_parameters` as recorded by a manifest (rebuilt for manifests written before it existed,
     whose splits all drew from the distractor pools of :data:`N_DISTRACTORS`)."""
     if "split_parameters" in m:
+        if not isinstance(m["split_parameters"], dict):
+            raise ValueError("its split_parameters are not a mapping")
         return m["split_parameters"]
-    p, d = m.get("parameters", {}), m.get("parameters", {}).get("data", {})
+    p = m.get("parameters", {})
+    d = p.get("data", {})
     return {"format_version": m.get("format_version"), "generator_version": m.get("generator_version"),
             "split": m.get("split"), "seed": m.get("seed"), "width": m.get("width"), "height": m.get("height"),
             "instances_per_class": p.get("instances_per_class"),
@@ -385,14 +394,32 @@ def _manifest_parameters(m: dict) -> dict:
 
 
 def _stale_parameters(out: Path, params: dict) -> str | None:
-    """``None`` when ``out`` holds no manifest or one of these parameters; else what differs, in words."""
+    """What of ``params`` the scenes in ``out`` were generated with otherwise, in words; ``None`` if nothing.
+
+    Raises a ``ValueError`` (and deletes nothing) where the folder is not this split's: its manifest names
+    another split or cannot be read, or it has no manifest but scenes of another image size.
+    """
     path = out / "manifest.json"
     if not path.exists():
-        return None
+        first = next(iter(sorted(out.glob("scene_*.npz"))), None)
+        if first is not None:
+            size = load_scene(first, check=False)["depth"].shape
+            if size != (params["height"], params["width"]):
+                raise ValueError(f"{out} holds scenes of size {size[1]}x{size[0]} and no manifest, but this split's "
+                                 f"are {params['width']}x{params['height']}: another output folder, or delete "
+                                 f"those scenes to generate the split here")
+        return None  # scenes of an interrupted run, written before manifests were written first
     try:
-        old = _manifest_parameters(json.loads(path.read_text()))
-    except (ValueError, AttributeError) as exc:
-        return f"unreadable manifest: {exc}"
+        m = json.loads(path.read_text())
+        if not isinstance(m, dict):
+            raise ValueError("it is not a JSON object")
+        old = _manifest_parameters(m)
+    except (ValueError, AttributeError, TypeError) as exc:
+        raise ValueError(f"{path} cannot be read ({exc}); delete it (and the scenes, unless you know they are "
+                         f"this split's) and run again") from exc
+    if old.get("split") != params["split"]:
+        raise ValueError(f"{out} holds the {old.get('split')!r} split, not {params['split']!r}: another output "
+                         f"folder, or delete its scenes and manifest to generate the split here")
     diff = [f"{k} {old.get(k)!r} -> {v!r}" if k != "metric_extent_range" else "metric_extent_range"
             for k, v in params.items() if old.get(k) != v]
     return ", ".join(diff) or None

@@ -69,33 +69,54 @@ def test_manifest(tiny_split):
 def test_a_folder_of_other_parameters_is_regenerated_a_matching_one_resumed(tmp_path, capsys):
     out = tmp_path / "stale"
     dataset.generate("tiny", "train", 2, 0, out, progress=False)
-    first = {i: dataset.scene_path(out, i).stat().st_mtime_ns for i in range(2)}
     manifest = out / "manifest.json"
     m = json.loads(manifest.read_text())
+
+    def mtimes():
+        return [dataset.scene_path(out, i).stat().st_mtime_ns for i in range(2)]
+
+    def rerun(written, seed=0):
+        before = mtimes()
+        manifest.write_text(json.dumps(written))
+        dataset.generate("tiny", "train", 2, seed, out, progress=False)
+        return [a != b for a, b in zip(before, mtimes())], capsys.readouterr().out
+
     # a manifest written before split_parameters existed, with the same parameters: resumed, nothing rewritten
     legacy = {k: v for k, v in m.items() if k != "split_parameters"}
-    manifest.write_text(json.dumps(legacy))
-    dataset.generate("tiny", "train", 2, 0, out, progress=False)
-    assert {i: dataset.scene_path(out, i).stat().st_mtime_ns for i in range(2)} == first
-    assert "regenerating" not in capsys.readouterr().out
-    # scenes drawn from another distractor pool: regenerated (and byte-identical to a fresh run), not mixed in
-    m["split_parameters"]["distractor_instances"] = 200
-    manifest.write_text(json.dumps(m))
-    dataset.generate("tiny", "train", 2, 0, out, progress=False)
-    assert "generated with other parameters (distractor_instances 200 -> 6)" in capsys.readouterr().out
-    for i in range(2):
-        assert dataset.scene_path(out, i).stat().st_mtime_ns != first[i]
-    assert json.loads(manifest.read_text())["split_parameters"] == dataset.split_parameters(CFG, "train", 0)
+    assert rerun(legacy) == ([False, False], "")
+    # another image size in such a manifest, another distractor pool, another seed: every scene regenerated
+    rewritten, said = rerun({**legacy, "width": 320})
+    assert rewritten == [True, True] and "(width 320 -> 160)" in said and "deleting them" in said
+    other_pool = {**m, "split_parameters": {**m["split_parameters"], "distractor_instances": 200}}
+    rewritten, said = rerun(other_pool)
+    assert rewritten == [True, True] and "generated with other settings (distractor_instances 200 -> 6)" in said
+    assert rerun(m, seed=5)[0] == [True, True]
+    assert json.loads(manifest.read_text())["split_parameters"] == dataset.split_parameters(CFG, "train", 5)
     fresh = tmp_path / "fresh"
-    dataset.generate("tiny", "train", 2, 0, fresh, progress=False)
-    for i in range(2):
+    dataset.generate("tiny", "train", 2, 5, fresh, progress=False)
+    for i in range(2):  # regenerated = what a fresh run writes
         assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(fresh, i))
-    # an unreadable manifest counts as other parameters too; another seed as well
-    manifest.write_text("{not json")
+
+
+def test_a_folder_that_is_not_the_splits_raises_and_keeps_its_files(tmp_path):
+    out = tmp_path / "other"
     dataset.generate("tiny", "train", 1, 0, out, progress=False)
-    assert "(unreadable manifest: " in capsys.readouterr().out
-    dataset.generate("tiny", "train", 1, 5, out, progress=False)
-    assert "seed 0 -> 5" in capsys.readouterr().out
+    manifest = out / "manifest.json"
+    m = json.loads(manifest.read_text())
+    scene = dataset.scene_path(out, 0)
+    before = _md5(scene)
+    with pytest.raises(ValueError, match="holds the 'train' split, not 'val'"):
+        dataset.generate("tiny", "val", 1, 0, out, progress=False)
+    for bad in ("{not json", "[1, 2]", json.dumps({**m, "split_parameters": 3})):
+        manifest.write_text(bad)
+        with pytest.raises(ValueError, match="cannot be read"):
+            dataset.generate("tiny", "train", 1, 0, out, progress=False)
+    manifest.unlink()  # scenes without a manifest (an interrupted run of an older version): resumed at their size
+    dataset.generate("tiny", "train", 1, 0, out, progress=False)
+    with pytest.raises(ValueError, match="holds scenes of size 160x120 and no manifest"):
+        manifest.unlink()
+        dataset.generate("course", "train", 1, 0, out, progress=False)
+    assert scene.exists() and _md5(scene) == before
 
 
 def test_resume_skips_finished_and_shards_union(tiny_split, tmp_path):
