@@ -7,8 +7,8 @@ Generate a split::
 
 writes ``scene_00000.npz ...`` and ``manifest.json``. The same arguments give byte-identical files (scene
 ``i`` depends only on ``(seed, i)``), each file is written atomically, and a rerun after an interruption
-skips the finished scenes. The manifest records what the scenes depend on (``split_parameters``), and a
-rerun in a folder whose scenes were generated with other parameters regenerates them. ``--shard K/N``
+skips the finished scenes. The manifest records the settings the scenes were generated with
+(``split_parameters``), and a rerun in a folder of scenes generated with other settings regenerates them. ``--shard K/N``
 generates only the indices ``i`` with ``i % N == K - 1``, so N machines can share a split and the union of
 their folders equals the single-machine result.
 

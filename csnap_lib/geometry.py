@@ -438,6 +438,12 @@ def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- boxes
+def bbox_diagonal(points) -> np.ndarray:
+    """The bounding-box diagonal of each cloud: ``(..., P, 3)`` -> ``(...)`` (notebook 08)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.linalg.norm(p.max(axis=-2) - p.min(axis=-2), axis=-1)
+
+
 def to_unit_diagonal(points, recentre: bool = False) -> np.ndarray:
     """Canonical clouds ``(..., P, 3)`` scaled to unit bounding-box diagonal, the convention of the canonical
     frame (notebook 02); with ``recentre`` also moved so that their bounding box is centred on the origin.
@@ -450,7 +456,7 @@ def to_unit_diagonal(points, recentre: bool = False) -> np.ndarray:
     if p.ndim < 2 or p.shape[-1] != 3 or p.shape[-2] < 1 or not np.all(np.isfinite(p)):
         raise ValueError(f"to_unit_diagonal: points must be finite (..., P, 3), got shape {p.shape}")
     lo, hi = p.min(axis=-2, keepdims=True), p.max(axis=-2, keepdims=True)
-    diag = np.linalg.norm(hi - lo, axis=-1, keepdims=True)  # (..., 1, 1)
+    diag = bbox_diagonal(p)[..., None, None]  # (..., 1, 1)
     if np.any(diag <= 1e-9):
         raise ValueError("to_unit_diagonal: a cloud has no extent (all its points coincide)")
     if recentre:

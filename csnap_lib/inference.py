@@ -551,7 +551,7 @@ class Predictor:
             idx = np.flatnonzero(turned)
             R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
-        decoded_diag = np.linalg.norm(pts.max(axis=1) - pts.min(axis=1), axis=-1) if len(pts) else np.zeros(0)
+        decoded_diag = geometry.bbox_diagonal(pts) if len(pts) else np.zeros(0)
         if self.unit_diagonal and len(pts):
             pts = geometry.to_unit_diagonal(pts)
         dets = []

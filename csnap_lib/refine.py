@@ -784,8 +784,8 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
         if af < bf:
             pj, sj = pts[j].astype(np.float64), ss[b] * float(torch.exp(rho[j].detach()))
             if unit_diagonal:
-                diag = float(np.linalg.norm(pj.max(axis=0) - pj.min(axis=0)))
-                pj, sj = geometry.to_unit_diagonal(pj), sj * diag
+                sj *= float(geometry.bbox_diagonal(pj))  # the factor goes into s: the posed cloud is unchanged
+                pj = geometry.to_unit_diagonal(pj)
             results[b] = ShapeFitResult(z[j].detach().numpy().astype(np.float32), pj.astype(np.float32), sj, bf, af,
                                         len(obs[b]), True, obs[b])
         else:

@@ -201,6 +201,8 @@ def test_to_unit_diagonal():
     C = g.to_unit_diagonal(P[0], recentre=True)
     np.testing.assert_allclose((C.max(axis=0) + C.min(axis=0)) / 2, 0.0, atol=1e-12)
     assert g.to_unit_diagonal(P.astype(np.float32)).dtype == np.float32
+    np.testing.assert_allclose(g.bbox_diagonal(P), np.linalg.norm(np.ptp(P, axis=1), axis=-1))
+    assert g.bbox_diagonal(np.array([[0.0, 0, 0], [3, 4, 0]])) == pytest.approx(5.0)
     with pytest.raises(ValueError, match="no extent"):
         g.to_unit_diagonal(np.ones((4, 3)))
     with pytest.raises(ValueError, match="finite"):
