@@ -529,12 +529,13 @@ def _append_step_log(history: dict, step: int, window: dict) -> None:
 
 def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | None = None,
                   stop_after_epochs: int | None = None, checkpoint_path=None, weights_path=None,
-                  progress: bool = True, on_epoch_end=None, device=None):
+                  progress: bool = True, on_epoch_end=None, device=None, max_val_scenes: int | None = None):
     """Train the CenterSnap network of preset ``cfg`` (resuming from its checkpoint); returns ``(model, history)``.
 
     ``epochs`` overrides ``cfg.net.epochs``; ``max_steps`` caps the optimiser steps per epoch (short demos);
     ``stop_after_epochs`` ends this call early after that many epochs *without* finishing training (used to
     demonstrate and test resuming). ``on_epoch_end(history)`` is called after each validation (live plots).
+    ``max_val_scenes`` validates on the first that many validation scenes only (short demos; ``None``: all).
     The best epoch's weights (lowest validation loss) are written to ``weights_path`` at the end.
     """
     from tqdm.auto import tqdm
@@ -561,6 +562,10 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
     train_set = NetSamples(split_dir(cfg.name, "train"), codes, cfg, augment=True, seed=cfg.net.seed,
                            rank=rank, world=world)
     val_set = NetSamples(split_dir(cfg.name, "val"), codes, cfg, augment=False)
+    if max_val_scenes is not None:
+        if int(max_val_scenes) < 1:
+            raise ValueError(f"max_val_scenes must be at least 1, got {max_val_scenes}")
+        val_set.order = val_set.order[: int(max_val_scenes)]
     torch.manual_seed(cfg.net.seed)
     model = build_model(cfg, device)
     steps_per_epoch = len(train_set) // cfg.net.batch_size

@@ -61,6 +61,21 @@ def test_resume_continues_with_identical_state(data_root, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_max_val_scenes_validates_on_a_subset(data_root, tmp_path, monkeypatch):
+    seen = []
+    real = train.validate
+    monkeypatch.setattr(train, "validate", lambda model, loader, *a, **k: seen.append(len(loader.dataset))
+                        or real(model, loader, *a, **k))
+    cfg = SMALL.replace(net={"epochs": 1})
+    train.train_network(cfg, checkpoint_path=tmp_path / "v.ck", weights_path=tmp_path / "v.pt", progress=False,
+                        max_val_scenes=2)
+    train.train_network(cfg, checkpoint_path=tmp_path / "w.ck", weights_path=tmp_path / "w.pt", progress=False)
+    assert seen == [2, 4]
+    with pytest.raises(ValueError, match="max_val_scenes"):
+        train.train_network(cfg, checkpoint_path=tmp_path / "x.ck", weights_path=tmp_path / "x.pt", progress=False,
+                            max_val_scenes=0)
+
+
 def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
     cfg = SMALL.replace(net={"epochs": 2})
     train.train_network(cfg, checkpoint_path=tmp_path / "c.ck", weights_path=tmp_path / "c.pt",
