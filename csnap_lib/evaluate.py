@@ -183,10 +183,13 @@ def default_out_dir(cfg: Config, split: str) -> Path:
 
 
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
-                     max_scenes: int | None = None, predictor=None, fit_shapes: bool = True) -> dict:
-    """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebook 09).
+                     max_scenes: int | None = None, predictor=None, fit_shapes: bool = True,
+                     refine_poses: bool = True) -> dict:
+    """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebooks 09, 10).
 
-    Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``.
+    Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``;
+    with ``refine_poses=False`` there is no refinement, so no ``refined`` nor ``reconstruction_refined``
+    (notebook 09 measures the network alone, notebook 10 adds CenterSnap-R).
     ``refined`` is :func:`refine.refine_detections` (ICP, the yaw search) and, with ``fit_shapes`` and a
     predictor that has an ``autoencoder``, the shape fit (:func:`refine.fit_shape`), whose reconstructions
     ``reconstruction_refined`` measures like ``reconstruction`` the direct ones (``fitted``: how many of the
@@ -213,7 +216,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     direct, refined = [], []
     canon_pred, canon_gt, cam_pred, cam_gt, chamfer_cls = [], [], [], [], []
     canon_ref, cam_ref, n_fitted = [], [], 0
-    decoder = getattr(predictor, "autoencoder", None) if fit_shapes else None
+    decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
     t_net = t_rec = t_ref = 0.0
     n_ref = 0
     for f in tqdm(files, desc=f"evaluating {cfg.name}/{split}", disable=not progress):
@@ -223,7 +226,8 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
         t_net += predictor.timings["network_ms"]
         t_rec += predictor.timings["reconstruction_ms"]
         t0 = time.perf_counter()
-        ref = refine.refine_detections(dets, scene["depth"], scene["K"], shape_decoder=decoder)
+        ref = (refine.refine_detections(dets, scene["depth"], scene["K"], shape_decoder=decoder) if refine_poses
+               else dets)
         t_ref += 1000 * (time.perf_counter() - t0)
         n_ref += len(dets)
         mv = min_pixels_at(cfg.net.min_visible_pixels, h, w)
@@ -244,7 +248,8 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
             chamfer_cls.append(cid)
     th = metrics.DEFAULT_THRESHOLDS
     out = {}
-    for name, res, mode in (("direct", direct, "nocs"), ("refined", refined, "nocs"), ("direct_exact_iou", direct, "exact")):
+    variants = [("direct", direct, "nocs"), ("refined", refined, "nocs"), ("direct_exact_iou", direct, "exact")]
+    for name, res, mode in variants if refine_poses else variants[::2]:
         iou_aps, pose_aps, _, _ = metrics.nocs_map(res, th["degree"], th["shift"], th["iou"], iou_mode=mode,
                                                    progress=False)
         summary = metrics.summarize(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"])
@@ -262,28 +267,32 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
                 "chamfer_camera_frame_per_category_m2": cam_cls, "matched_objects": len(chamfer_cls)}
 
     out["reconstruction"] = chamfers(canon_pred, cam_pred)
-    out["reconstruction_refined"] = {**chamfers(canon_ref, cam_ref), "fitted": n_fitted}
-    cd_cls, cd_ref_cls = out["reconstruction"]["chamfer_per_category"], out["reconstruction_refined"]["chamfer_per_category"]
+    if refine_poses:
+        out["reconstruction_refined"] = {**chamfers(canon_ref, cam_ref), "fitted": n_fitted}
+    cd_cls = out["reconstruction"]["chamfer_per_category"]
+    cd_ref_cls = out["reconstruction_refined"]["chamfer_per_category"] if refine_poses else None
     n = max(len(files), 1)
     out["timing"] = {"scenes": len(files), "network_ms_mean": t_net / n, "reconstruction_ms_mean": t_rec / n,
-                     "refine_ms_per_object": t_ref / max(n_ref, 1), "detections": n_ref}
+                     "detections": n_ref} | ({"refine_ms_per_object": t_ref / max(n_ref, 1)} if refine_poses else {})
     out_dir = ensure_dir(Path(out_dir or default_out_dir(cfg, split)))
-    for name in ("direct", "refined"):
+    curves = ("direct", "refined") if refine_poses else ("direct",)
+    for name in curves:
         iou_aps, pose_aps = out.pop(f"_curves_{name}")
         fig = plot_ap_curves(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"],
                              title=f"CenterSnap{'-R' if name == 'refined' else ''} on {cfg.name}/{split} ({len(files)} scenes)")
         fig.savefig(out_dir / f"ap_{name}.png", dpi=80, bbox_inches="tight")
         plt.close(fig)
-    table = metrics.results_table_markdown(out["direct"], out["refined"], title=f"Ours ({cfg.name} {split}, {len(files)} scenes)",
+    table = metrics.results_table_markdown(out["direct"], out.get("refined"), title=f"Ours ({cfg.name} {split}, {len(files)} scenes)",
                                            refined_name="CenterSnap-R (ICP, shape fit)" if decoder is not None
                                            else "CenterSnap-R (ICP)")
     table += "\n\n" + metrics.chamfer_table_markdown(
         cd_cls, title=f"Ours ({cfg.name} {split}), direct",
-        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None else None) + "\n"
+        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None and cd_ref_cls is not None
+        else None) + "\n"
     (out_dir / "table.md").write_text(table)
     folder = out_dir.resolve()
     out["outputs"] = {"folder": str(folder.relative_to(REPO_ROOT) if folder.is_relative_to(REPO_ROOT) else folder),
-                      "files": ["ap_direct.png", "ap_refined.png", "table.md"]}
+                      "files": [f"ap_{name}.png" for name in curves] + ["table.md"]}
     return out
 
 

@@ -138,6 +138,19 @@ def test_evaluate_network_with_a_perfect_predictor(tmp_path):
     assert "| Ours (tiny test, 4 scenes): CenterSnap | 100.0 | 100.0 |" in (tmp_path / "table.md").read_text()
 
 
+def test_evaluate_network_without_refinement(tmp_path):
+    files = sorted(dataset.ensure_split(CFG, "test", progress=False).glob("scene_*.npz"))[:2]
+    scenes = [dataset.load_scene(f) for f in files]
+    h, w = CFG.image_size
+    out = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path, max_scenes=2, refine_poses=False,
+                                    predictor=GroundTruthPredictor(scenes, min_pixels_at(CFG.net.min_visible_pixels, h, w)))
+    assert {"direct", "direct_exact_iou", "reconstruction", "timing"} <= set(out)
+    assert not {"refined", "reconstruction_refined"} & set(out) and "refine_ms_per_object" not in out["timing"]
+    assert [out["direct"][k] for k in evaluate.NOCS_KEYS] == [100.0] * 9
+    assert out["outputs"]["files"] == ["ap_direct.png", "table.md"] and not (tmp_path / "ap_refined.png").exists()
+    assert "CenterSnap-R" not in (tmp_path / "table.md").read_text().split("| Ours")[1]
+
+
 def test_json_safe():
     x = {"a": np.float32(1.5), "b": [np.nan, np.inf, -np.inf, 2.0], "c": (np.int64(3), {"d": np.float64(np.nan)}),
          "e": "text", "f": None, "g": True}
