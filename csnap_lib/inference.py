@@ -681,6 +681,57 @@ def match_detections(dets: list, scene: dict, max_dist_m: float = 0.1) -> list:
     return pairs
 
 
+FAILURE_CAUSES = ("false peak on a distractor", "false peak elsewhere", "class confusion", "occluded or small",
+                  "no peak", "facing the wrong way")
+
+
+def failure_causes(dets: list, scene: dict, min_visible_pixels: int = 0, max_dist_m: float = 0.1) -> list:
+    """Why each error of one image happened: ``[(cause, detail, det_index, gt_index), ...]`` (notebook 08).
+
+    ``cause`` is one of :data:`FAILURE_CAUSES`. An unmatched detection (:func:`match_detections`) is a false
+    peak, "on a distractor" when a distractor's pixel lies under it (``det_index`` set, ``gt_index`` the
+    object under it or -1). A missed category object with at least ``min_visible_pixels`` visible pixels is a
+    "class confusion" when an unmatched detection of another class lies within ``max_dist_m``, "occluded or
+    small" when fewer than three times ``min_visible_pixels`` (at least 100) of its pixels are visible, else
+    "no peak". A matched camera, laptop or mug (not symmetric) turned more than 90 degrees about its up axis
+    is "facing the wrong way". ``detail`` is a short text for a figure title.
+    """
+    from csnap_lib import geometry
+
+    pairs = match_detections(dets, scene, max_dist_m)
+    matched_det, matched_gt = {k for k, _, _ in pairs}, {i for _, i, _ in pairs}
+    names, h, w = geometry.CLASS_NAMES, *np.asarray(scene["depth"]).shape
+    out = []
+    for k, d in enumerate(dets):
+        if k in matched_det:
+            continue
+        u, v = np.clip(np.round(d.pixel).astype(int), 0, [w - 1, h - 1])
+        owner = int(scene["instance_mask"][v, u]) - 1
+        on_distractor = owner >= 0 and int(scene["class_ids"][owner]) == 0
+        out.append(("false peak on a distractor" if on_distractor else "false peak elsewhere",
+                    f"a {d.class_name} on " + ("a distractor" if on_distractor else "the table" if owner < 0
+                                               else f"a {names[int(scene['class_ids'][owner])]}"), k, owner))
+    small = max(3 * int(min_visible_pixels), 100)
+    for i, c in enumerate(scene["class_ids"]):
+        if c <= 0 or i in matched_gt or scene["visible_pixels"][i] < min_visible_pixels:
+            continue
+        t = scene["T_cam_obj"][i][:3, 3]
+        near = [k for k, d in enumerate(dets) if k not in matched_det and np.linalg.norm(d.t - t) < max_dist_m]
+        if near:
+            out.append(("class confusion", f"a {names[int(c)]} named {dets[near[0]].class_name}", near[0], i))
+        elif scene["visible_pixels"][i] < small:
+            out.append(("occluded or small", f"a {names[int(c)]}, {int(scene['visible_pixels'][i])} px visible", -1, i))
+        else:
+            out.append(("no peak", f"a {names[int(c)]} missed", -1, i))
+    for k, i, _ in pairs:
+        c = int(scene["class_ids"][i])
+        if c in geometry.FACING_CLASS_IDS and not geometry.is_symmetric(c, bool(scene["handle_visible"][i])):
+            _, yaw = geometry.up_and_yaw_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3])
+            if abs(yaw) > 90:
+                out.append(("facing the wrong way", f"a {names[c]} turned {abs(yaw):.0f} deg", k, i))
+    return out
+
+
 def quick_evaluation(predictor: "Predictor", scenes, min_visible_pixels: int | None = None, progress=True) -> dict:
     """Detection recall/precision and mean rotation/translation errors of matched detections (notebook 07).
 

@@ -235,3 +235,37 @@ def test_decoded_shapes_are_unit_diagonal_unless_asked_not_to():
     np.testing.assert_allclose(unit.size, 2 * np.abs(unit.points_canon).max(axis=0), rtol=1e-6)
     np.testing.assert_allclose(unit.points_cam, geometry.canonical_to_camera(unit.points_canon, unit.R, unit.t, unit.s),
                                atol=1e-5)
+
+
+def _record(class_id, t, R=np.eye(3), pixel=(0.0, 0.0)):
+    """A bare Detection at translation t (what failure_causes reads: class, t, R, peak pixel)."""
+    z = np.zeros(3)
+    return inference.Detection(class_id=class_id, class_name=geometry.CLASS_NAMES[class_id], score=0.9,
+                               class_score=1.0, pixel=np.asarray(pixel, float), R=np.asarray(R, float),
+                               t=np.asarray(t, float), s=0.2, code=np.zeros(128), points_canon=np.zeros((1, 3)),
+                               points_cam=np.zeros((1, 3)), size=z, box_cam=np.zeros((8, 3)))
+
+
+def test_failure_causes_name_each_kind_of_error():
+    h, w = 40, 60
+    T = np.stack([np.eye(4)] * 5)
+    centres = [(0.0, 0, 1.0), (0.3, 0, 1.0), (-0.3, 0, 1.0), (0.0, 0.3, 1.0), (0.0, -0.3, 1.2)]
+    for k, c in enumerate(centres):
+        T[k, :3, 3] = c
+    mask = np.zeros((h, w), np.int32)
+    mask[5, 50] = 5  # object 4 (a distractor) under a false peak
+    scene = {"class_ids": np.array([3, 6, 1, 2, 0]), "T_cam_obj": T, "handle_visible": np.array([1, 1, 1, 1, 0]),
+             "visible_pixels": np.array([900, 900, 40, 900, 900]), "instance_mask": mask, "depth": np.ones((h, w))}
+    dets = [_record(3, centres[0], R=geometry.rot_y(np.pi)),  # the camera, found but turned round
+            _record(5, centres[1]),  # the mug, named laptop
+            _record(4, (0.0, -0.3, 1.2), pixel=(50, 5)),  # a can on the distractor
+            _record(4, (0.5, 0.5, 2.0), pixel=(1, 1))]  # a can on the table
+    causes = inference.failure_causes(dets, scene, min_visible_pixels=20)
+    kinds = sorted((c, k, i) for c, _, k, i in causes)
+    assert kinds == sorted([("facing the wrong way", 0, 0), ("false peak on a distractor", 2, 4),
+                            ("false peak elsewhere", 3, -1), ("false peak elsewhere", 1, -1),
+                            ("class confusion", 1, 1), ("occluded or small", -1, 2), ("no peak", -1, 3)])
+    assert all(c in inference.FAILURE_CAUSES for c, *_ in causes)
+    assert "mug named laptop" in dict((c, d) for c, d, *_ in causes)["class confusion"]
+    perfect = [_record(c, centres[k]) for k, c in enumerate(scene["class_ids"]) if c > 0]
+    assert inference.failure_causes(perfect, scene, min_visible_pixels=20) == []
