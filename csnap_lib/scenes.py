@@ -73,6 +73,25 @@ def random_color(rng: np.random.Generator, sat=(0.25, 0.9), val=(0.35, 0.95)) ->
     return colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(*sat), rng.uniform(*val))
 
 
+CAMERA_DISTANCE_M = (0.55, 1.3)  # from the look-at point
+CAMERA_ELEVATION_DEG = (25.0, 65.0)  # above the table plane
+
+
+def sample_camera(rng: np.random.Generator) -> np.ndarray:
+    """A random camera looking at the table: ``T_cam_world`` (4, 4) (notebook 03 writes it by hand).
+
+    Distance uniform in :data:`CAMERA_DISTANCE_M` (m) from a look-at point jittered around the table centre
+    (a few cm), elevation uniform in :data:`CAMERA_ELEVATION_DEG`, azimuth uniform; the image's up is the
+    world's +y (``geometry.look_at``). Draws five numbers (then three for the jitter) from ``rng``, in a fixed order.
+    """
+    dist = rng.uniform(*CAMERA_DISTANCE_M)
+    elev = np.radians(rng.uniform(*CAMERA_ELEVATION_DEG))
+    azim = rng.uniform(0, 2 * np.pi)
+    target = np.array([rng.normal(0, 0.04), rng.uniform(0.0, 0.06), rng.normal(0, 0.04)])
+    eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.sin(elev), np.cos(elev) * np.sin(azim)])
+    return geometry.look_at(eye, target, up=(0, 1, 0))
+
+
 def sample_scene(rng: np.random.Generator, width: int, height: int, category_seeds: dict,
                  distractor_seeds, min_objects: int = 2, max_objects: int = 6,
                  p_distractor: float = 0.5, max_tries: int = 200) -> SceneSpec:
@@ -112,13 +131,7 @@ def sample_scene(rng: np.random.Generator, width: int, height: int, category_see
         T = geometry.make_pose(geometry.rot_y(yaw), [x, 0.5 * scale * shape.size[1], z])
         placed.append(SceneObject(cid, seed, scale, T, random_color(rng)))
 
-    # camera: distance, elevation above the table, azimuth, look-at jitter
-    dist = rng.uniform(0.55, 1.3)
-    elev = np.radians(rng.uniform(25, 65))
-    azim = rng.uniform(0, 2 * np.pi)
-    target = np.array([rng.normal(0, 0.04), rng.uniform(0.0, 0.06), rng.normal(0, 0.04)])
-    eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.sin(elev), np.cos(elev) * np.sin(azim)])
-    T_cam_world = geometry.look_at(eye, target, up=(0, 1, 0))
+    T_cam_world = sample_camera(rng)
 
     lights = []
     for _ in range(int(rng.integers(1, 3))):

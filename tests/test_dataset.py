@@ -205,3 +205,33 @@ def test_depth_noise_corrupts_input_but_not_much(rng):
     assert np.array_equal(depth_noise.add_depth_noise(depth, rng, strength=0), depth)
     with pytest.raises(ValueError):
         depth_noise.add_depth_noise(depth.astype(np.uint16), rng)
+
+
+def test_noise_stages_end_where_add_depth_noise_ends():
+    depth = np.full((120, 160), 1.0, np.float32)
+    depth[40:80, 50:110] = 0.7
+    stages = depth_noise.noise_stages(depth, np.random.default_rng(4))
+    assert [name for name, _ in stages] == list(depth_noise.NOISE_STAGES)
+    assert np.array_equal(stages[-1][1], depth_noise.add_depth_noise(depth, np.random.default_rng(4)))
+    holes = [int((img == 0).sum()) for _, img in stages]
+    assert holes[0] <= holes[1] < holes[2]  # the dropout stages only add holes
+    kept = (stages[2][1] > 0) & (stages[3][1] > 0)
+    assert not np.array_equal(stages[3][1][kept], stages[2][1][kept])  # the correlated noise moves depth values
+    assert np.array_equal(stages[0][1][depth == 0], depth[depth == 0])
+
+
+def test_sampled_cameras_look_at_the_table_from_the_stated_ranges():
+    from csnap_lib import scenes
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        T = scenes.sample_camera(rng)
+        assert geometry.is_rotation(T[:3, :3], 1e-9)
+        eye = geometry.sim3_inverse(T)[:3, 3]  # the camera centre in the world
+        forward = T[2, :3]  # the optical axis (camera z) in world coordinates
+        target = eye + forward * (eye[1] - 0.03) / -forward[1]  # where the axis meets y = 0.03 (about the target)
+        assert np.hypot(target[0], target[2]) < 0.25  # it looks at the table centre
+        elev = np.degrees(np.arcsin(-forward[1]))
+        lo, hi = scenes.CAMERA_ELEVATION_DEG
+        assert lo - 1e-6 <= elev <= hi + 1e-6
+        assert scenes.CAMERA_DISTANCE_M[0] - 0.07 < np.linalg.norm(eye - target) < scenes.CAMERA_DISTANCE_M[1] + 0.07
