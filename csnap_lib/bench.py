@@ -259,7 +259,7 @@ def bench_train(repeat: int = 10) -> dict:
 
 
 def bench_refine(n_scenes: int = 20) -> dict:
-    """CenterSnap-R per object on the first ``n_scenes`` course test scenes with the course weights (notebook 09).
+    """CenterSnap-R per object on the first ``n_scenes`` course test scenes with the course weights (notebook 10).
 
     ``refine_pose_ms_per_object``: :func:`refine.refine_detections` without the shape fit (ICP, the yaw search
     for cameras, laptops and mugs, the neighbours' boxes excluded); ``refine_shape_fit_ms_per_object``:

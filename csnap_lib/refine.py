@@ -44,7 +44,7 @@ from csnap_lib import geometry
 
 @dataclass(frozen=True)
 class RefineResult:
-    """The outcome of :func:`refine_pose` (notebook 09).
+    """The outcome of :func:`refine_pose` (notebook 10).
 
     ``R`` (3, 3) and ``t`` (3,) are the refined pose (the input pose when the refinement did not lower the
     cost: then ``accepted`` is False). ``n_inliers`` counts the model points with an observed point within
@@ -102,7 +102,7 @@ def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarra
 
 
 def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
-    """Unit surface normals (H, W, 3) from a depth image, pointing towards the camera (notebook 09).
+    """Unit surface normals (H, W, 3) from a depth image, pointing towards the camera (notebook 10).
 
     The normal at a pixel is the cross product of the central differences of its back-projected
     neighbours (left/right and up/down). It is zero where a neighbour has no depth or where the depth
@@ -337,7 +337,7 @@ def _pose_cost(P, Nm, s, R, t, Qc, Nc, max_corr_dist: float, huber: float, norma
 def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
                 max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
                 exclude_mask=None, history: list | None = None) -> RefineResult:
-    """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 09).
+    """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 10).
 
     ``points_canon`` (P, 3) is the reconstructed canonical cloud, ``(R, t, s)`` the predicted pose and
     metric scale (``p = R (s p_c) + t``; ``s`` stays fixed), ``depth`` (H, W) float metres with 0 = missing,
@@ -497,7 +497,7 @@ YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
 def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 5,
                margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
                **kwargs) -> RefineResult:
-    """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 09).
+    """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 10).
 
     ICP is local: it cannot turn round a camera, laptop or mug that the network placed facing the wrong way
     (the course network learns the up axis of every class long before the yaw of the asymmetric ones). This
@@ -578,7 +578,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
 # ------------------------------------------------------------------------------------------- shape fit
 @dataclass(frozen=True)
 class ShapeFitResult:
-    """The outcome of :func:`fit_shape` (notebook 09).
+    """The outcome of :func:`fit_shape` (notebook 10).
 
     ``code`` (L,) the fitted shape code, ``points_canon`` (P, 3) its decoded canonical points and ``s`` the
     fitted metric scale (the inputs when the fit did not lower the cost: then ``accepted`` is False).
@@ -624,7 +624,7 @@ def _shape_observation(P, R, t, s, d, K, valid, margin: float, floor: float, max
 
 
 def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) -> ShapeFitResult:
-    """Fit the shape code (and the scale) of a posed detection to the depth around it (notebook 09).
+    """Fit the shape code (and the scale) of a posed detection to the depth around it (notebook 10).
 
     The course's addition to CenterSnap-R: the network's shape code of a novel object is a guess from one image
     (its Chamfer distance is several times the auto-encoder's own), while the depth shows the visible side of
@@ -837,7 +837,7 @@ def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult, sha
 def refine_detections(detections: Sequence, depth, K, *, exclude_others: bool = True,
                       return_results: bool = False, yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
                       shape_decoder=None, shape_kwargs: Mapping | None = None, **kwargs):
-    """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 09).
+    """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 10).
 
     Each detection is a dict or an object with ``R``, ``t``, ``s`` and ``points_canon``; a dict copy also
     gets the :class:`RefineResult` under ``"refine"``; a dataclass is copied with ``dataclasses.replace``.

@@ -1,4 +1,4 @@
-"""Image-space figures: RGB / depth / mask grids and projected 3D boxes and axes (notebooks 03, 08, 09)."""
+"""Image-space figures: RGB / depth / mask grids and projected 3D boxes and axes (notebooks 03, 08-10)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,13 @@ import numpy as np
 
 from csnap_lib import geometry
 
+MISSING_DEPTH_COLOR = "black"  # every depth figure draws missing depth (0) in this colour
 CLASS_COLORS = {0: "#9e9e9e", 1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c", 4: "#d62728", 5: "#9467bd", 6: "#8c564b"}
 
 
 def depth_to_rgb(depth, vmin=None, vmax=None, cmap="viridis") -> np.ndarray:
-    """Colour-map a metric depth image (H, W); missing depth (0) is drawn black."""
+    """Colour-map a metric depth image (H, W) in metres to uint8 RGB (H, W, 3); missing depth (0) gets
+    :data:`MISSING_DEPTH_COLOR` (notebooks 01, 03)."""
     import matplotlib
 
     d = np.asarray(depth, dtype=np.float32)
@@ -19,7 +21,7 @@ def depth_to_rgb(depth, vmin=None, vmax=None, cmap="viridis") -> np.ndarray:
     hi = float(np.max(d[valid])) if vmax is None and valid.any() else (vmax or 1.0)
     x = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
     rgb = matplotlib.colormaps[cmap](x)[..., :3]
-    rgb[~valid] = 0
+    rgb[~valid] = matplotlib.colors.to_rgb(MISSING_DEPTH_COLOR)
     return (rgb * 255).astype(np.uint8)
 
 
@@ -42,8 +44,9 @@ def show_rgbd(scene: dict, axes=None, title: str | None = None):
     axes[0].imshow(scene["rgb"])
     axes[0].set_title("colour" if title is None else title)
     d = np.ma.masked_equal(scene["depth"], 0)
-    im = axes[1].imshow(d, cmap="viridis")
-    axes[1].set_title("depth (m; white = missing)")
+    cmap = plt.get_cmap("viridis").with_extremes(bad=MISSING_DEPTH_COLOR)
+    im = axes[1].imshow(d, cmap=cmap)
+    axes[1].set_title(f"depth (m; {MISSING_DEPTH_COLOR} = missing)")
     fig.colorbar(im, ax=axes[1], fraction=0.035)
     axes[2].imshow(mask_to_rgb(scene["instance_mask"]))
     axes[2].set_title("instance mask")
