@@ -50,7 +50,8 @@ def heatmap_overlay(ax, rgb, heatmap, peaks=None, stride: int = 8, alpha: float 
 
 
 def heatmap_panels(rgb, maps: dict, peaks: dict | None = None, stride: int = 8, size: float = 3.2):
-    """One :func:`heatmap_overlay` panel per entry of ``maps`` (``{title: heatmap}``), side by side.
+    """One :func:`heatmap_overlay` panel per entry of ``maps`` (``{title: heatmap}``), side by side, with one
+    colour bar (the heatmap value, 0 to 1) on the last panel.
 
     ``peaks`` optionally maps the same titles to peak lists. Returns the figure (notebook 05).
     """
@@ -59,8 +60,8 @@ def heatmap_panels(rgb, maps: dict, peaks: dict | None = None, stride: int = 8, 
     n = len(maps)
     H, W = _to_numpy(rgb).shape[:2]
     fig, axes = plt.subplots(1, n, figsize=(size * n, size * H / W + 0.4), squeeze=False)
-    for ax, (title, heat) in zip(axes[0], maps.items()):
-        heatmap_overlay(ax, rgb, heat, (peaks or {}).get(title), stride=stride, title=title)
+    for k, (ax, (title, heat)) in enumerate(zip(axes[0], maps.items())):
+        heatmap_overlay(ax, rgb, heat, (peaks or {}).get(title), stride=stride, title=title, colorbar=k == n - 1)
     fig.tight_layout()
     return fig
 
@@ -114,20 +115,27 @@ def param_channels_figure(params, mask=None, latent_channels: int = 6, size: flo
         _panel(axes[1, k], p[ROTATION.start + k], m, f"R{k // 3}{k % 3}")
     for k, name in enumerate(("t_x (m)", "t_y (m)")):
         axes[2, k].set_axis_on()
-        _panel(axes[2, k], p[TRANSLATION.start + k], m, name)
+        fig.colorbar(_panel(axes[2, k], p[TRANSLATION.start + k], m, name), ax=axes[2, k], fraction=0.04)
     axes[2, 2].set_axis_on()
-    _panel(axes[2, 2], p[TRANSLATION.start + 2], m, "t_z (m)", cmap="viridis", symmetric=False)
+    art = _panel(axes[2, 2], p[TRANSLATION.start + 2], m, "t_z (m)", cmap="viridis", symmetric=False)
+    fig.colorbar(art, ax=axes[2, 2], fraction=0.04)
     axes[2, 3].set_axis_on()
-    _panel(axes[2, 3], p[SCALE.start], m, "s (m)", cmap="viridis", symmetric=False)
+    art = _panel(axes[2, 3], p[SCALE.start], m, "s (m)", cmap="viridis", symmetric=False)
+    fig.colorbar(art, ax=axes[2, 3], fraction=0.04)
     fig.suptitle("141-D parameter map: shape code (row 1, first channels), rotation (row 2), t and s (row 3)",
                  fontsize=9)
     fig.tight_layout()
     return fig
 
 
-def class_map_overlay(ax, rgb, semantic, stride: int = 8, alpha: float = 0.5, title: str | None = None):
-    """Draw a class-id map (h, w) (0 = background, transparent) over ``rgb`` with one colour per class."""
+def class_map_overlay(ax, rgb, semantic, stride: int = 8, alpha: float = 0.5, title: str | None = None,
+                      legend: bool = True):
+    """Draw a class-id map (h, w) (0 = background, transparent) over ``rgb`` (H, W, 3) with one colour per class,
+    and (``legend``) a legend of the classes present (notebook 06)."""
     from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    from csnap_lib.geometry import CLASS_NAMES
 
     img = _to_numpy(rgb)
     sem = _squeeze_map(semantic).astype(float)
@@ -136,6 +144,10 @@ def class_map_overlay(ax, rgb, semantic, stride: int = 8, alpha: float = 0.5, ti
     ax.imshow(img)
     ax.imshow(np.where(sem > 0, sem, np.nan), extent=(-0.5, W - 0.5, H - 0.5, -0.5), cmap=ListedColormap(colours),
               vmin=-0.5, vmax=6.5, alpha=alpha, interpolation="nearest")
+    present = [int(c) for c in np.unique(sem[np.isfinite(sem)]) if 0 < c < len(colours)]
+    if legend and present:
+        ax.legend(handles=[Patch(color=colours[c], alpha=0.8, label=CLASS_NAMES[c]) for c in present],
+                  fontsize=7, loc="lower left", framealpha=0.7)
     if title:
         ax.set_title(title, fontsize=9)
     ax.set_axis_off()
