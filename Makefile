@@ -18,7 +18,7 @@ PORT ?= 8888
 # the Jupyter kernel of the course venv, under its own name (the notebooks' metadata names it)
 KERNEL := csnap-course
 
-.PHONY: setup system-packages lab test unit notebooks course weights ship-weights bench lint clean-data
+.PHONY: setup system-packages lab test unit notebooks student course weights ship-weights bench lint clean-data
 
 setup: system-packages $(STAMP)
 
@@ -52,11 +52,16 @@ lab: setup
 	$(RUN) $(VENV)/bin/jupyter lab --notebook-dir=notebooks --ip=127.0.0.1 --port=$(PORT) --no-browser \
 	  $(if $(filter 0,$(shell id -u)),--allow-root)
 
-# tiny data + weights once (shared by the notebooks and the demo test), then the unit tests and every
-# notebook in one pytest run, two at a time
-test: setup
+# tiny data + weights once (shared by the notebooks and the demo test), the student copies, then the unit
+# tests, every notebook (a wrong solution fails it) and every student copy in one pytest run, two at a time
+test: setup student
 	$(FAST) $(RUN) $(PY) -m csnap_lib.train --preset tiny --quick-eval 0
-	$(FAST) $(ONE_THREAD) $(RUN) $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 --durations=12 tests notebooks
+	$(FAST) $(ONE_THREAD) $(RUN) CSNAP_EXPECT_SOLVED=1 $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 --durations=12 \
+	  tests notebooks student
+
+# the student copies: student/NN_*.ipynb with every solution replaced by a stub (git-ignored)
+student: setup
+	$(PY) -m csnap_lib.exercises student --out student
 
 unit: setup
 	$(FAST) $(ONE_THREAD) $(RUN) $(PY) -m pytest -q -n 2 tests
