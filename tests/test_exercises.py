@@ -1,6 +1,6 @@
 """``csnap_lib.exercises``: verdicts without answers, student copies without solutions."""
 
-import os
+from pathlib import Path
 
 import nbformat
 import pytest
@@ -81,3 +81,25 @@ def test_a_student_copy_has_stubs_and_no_solutions(tmp_path):
     namespace = {"exercises": exercises}
     exec(cell.source, namespace)  # the stub runs and reports "not attempted"
     assert not list(tmp_path.glob("student/*.tmp"))
+
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_the_student_copy_of_each_notebook_holds_no_solution(path, tmp_path):
+    (out,) = exercises.write_student_copies([path], tmp_path)
+    committed, student = nbformat.read(path, 4), nbformat.read(out, 4)
+    assert len(committed.cells) == len(student.cells)
+    stubs = 0
+    for a, b in zip(committed.cells, student.cells):
+        assert exercises.BEGIN not in b.source and exercises.END not in b.source
+        if exercises.BEGIN in a.source:
+            solution = a.source.split(exercises.BEGIN, 1)[1].split(exercises.END, 1)[0]
+            lines = {ln.strip() for ln in solution.splitlines() if len(ln.strip()) > 6 and not ln.strip().startswith("#")}
+            assert not [ln for ln in lines if ln in b.source], f"{path.name}: solution code left in the copy"
+            assert "raise NotImplementedError(\"exercise" in b.source and b.outputs == []
+            stubs += 1
+        else:
+            assert a.source == b.source
+    assert stubs >= 2, f"{path.name}: {stubs} exercises stubbed, at least 2 expected"

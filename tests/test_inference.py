@@ -237,9 +237,10 @@ def test_decoded_shapes_are_unit_diagonal_unless_asked_not_to():
                                atol=1e-5)
 
 
-def _record(class_id, t, R=np.eye(3), pixel=(0.0, 0.0)):
+def _record(class_id, t, R=None, pixel=(0.0, 0.0)):
     """A bare Detection at translation t (what failure_causes reads: class, t, R, peak pixel)."""
     z = np.zeros(3)
+    R = np.eye(3) if R is None else R
     return inference.Detection(class_id=class_id, class_name=geometry.CLASS_NAMES[class_id], score=0.9,
                                class_score=1.0, pixel=np.asarray(pixel, float), R=np.asarray(R, float),
                                t=np.asarray(t, float), s=0.2, code=np.zeros(128), points_canon=np.zeros((1, 3)),

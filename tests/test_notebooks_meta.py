@@ -100,16 +100,54 @@ def skeleton_problems(nb, stem: str) -> list[str]:
     for phrase in ("You will", "Prerequisites", "Run time"):
         if phrase not in intro:
             problems.append(f"the introduction (before '## 1.') must mention {phrase!r}")
-    # exercises come with check_ helpers
-    code_after_exercises = []
-    seen = False
-    for c in cells:
-        if c.get("cell_type") == "markdown" and re.search(r"^## Exercises", _source(c), re.M):
-            seen = True
-        elif seen and c.get("cell_type") == "code":
-            code_after_exercises.append(_source(c))
-    if seen and not any(re.search(r"def check_\w+\(", s) for s in code_after_exercises):
-        problems.append("the exercises define no check_...() helper")
+    return problems
+
+
+MIN_EXERCISES, MIN_CODE_EXERCISES = 3, 2
+BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
+VERDICT = re.compile(r"^exercise (\d\d\.\d+) \(.*\): (correct|not quite|not attempted)", re.M)
+
+
+def exercise_problems(nb, stem: str) -> list[str]:
+    """Exercises the csnap_lib.exercises way: enough of them, solutions marked, collapsed, all correct.
+
+    Each exercise cell (metadata ``csnap_exercise``) holds one ``### BEGIN/END SOLUTION`` block and calls
+    ``exercises.check``; at least two are code the student writes (a ``def`` whose body is the solution); the
+    committed outputs say "correct" for every one; no checker output shows an expected value.
+    """
+    problems = []
+    cells = nb.get("cells", [])
+    ex = [(i, c) for i, c in enumerate(cells) if c.get("cell_type") == "code" and "csnap_exercise" in c.get("metadata", {})]
+    if len(ex) < MIN_EXERCISES:
+        problems.append(f"{len(ex)} exercise cells (metadata csnap_exercise), at least {MIN_EXERCISES} expected")
+    code_ex = 0
+    for i, c in ex:
+        src, label = _source(c), c["metadata"]["csnap_exercise"]
+        if not label.startswith(stem[:2] + "."):
+            problems.append(f"cell {i}: exercise label {label!r} must start with {stem[:2]!r}.")
+        if src.count(BEGIN) != 1 or src.count(END) != 1 or src.index(BEGIN) > src.index(END):
+            problems.append(f"cell {i}: exercise {label} needs one {BEGIN!r} ... {END!r} block")
+            continue
+        if f'exercises.check("{label}"' not in src:
+            problems.append(f"cell {i}: exercise {label} must call exercises.check({label!r}, ...)")
+        if not c["metadata"].get("jupyter", {}).get("source_hidden"):
+            problems.append(f"cell {i}: exercise {label} must be collapsed (jupyter.source_hidden)")
+        body = src[src.index(BEGIN) + len(BEGIN):src.index(END)]
+        head = src[:src.index(BEGIN)]
+        if re.search(r"^def \w+\(", head, re.M) and not re.search(r"^\s*return [^\n]*$", body.strip(), re.S) \
+                or len([ln for ln in body.splitlines() if ln.strip() and not ln.strip().startswith("#")]) > 1:
+            code_ex += 1
+        verdicts = VERDICT.findall("".join(_output_texts(c)))
+        if [v for lab, v in verdicts if lab == label] != ["correct"]:
+            problems.append(f"cell {i}: the committed output of exercise {label} must say 'correct' once, got {verdicts}")
+    if ex and code_ex < MIN_CODE_EXERCISES:
+        problems.append(f"{code_ex} exercises ask for code (more than a one-line value), at least {MIN_CODE_EXERCISES}")
+    for i, c in enumerate(cells):
+        text = "".join(_output_texts(c)) if c.get("cell_type") == "code" else ""
+        if re.search(r"expected\s*:?\s*[-\d(\[]", text):
+            problems.append(f"cell {i}: a checker output shows an expected value")
+        if c.get("cell_type") == "code" and BEGIN in _source(c) and "csnap_exercise" not in c.get("metadata", {}):
+            problems.append(f"cell {i}: a solution block outside an exercise cell (metadata csnap_exercise)")
     return problems
 
 
@@ -191,6 +229,7 @@ ALL_CHECKS = {
     "setup_cell": lambda nb, path: setup_cell_problems(nb),
     "size": lambda nb, path: size_problems(nb, path.stat().st_size),
     "paths": lambda nb, path: path_problems(nb),
+    "exercises": lambda nb, path: exercise_problems(nb, path.stem),
 }
 
 
@@ -223,6 +262,14 @@ def _stream(text):
     return {"output_type": "stream", "name": "stdout", "text": text}
 
 
+def _exercise(label, count, code=True):
+    body = "    y = 2 * x\n    return y" if code else "    return 7"
+    src = (f"def f(x=1):\n    {BEGIN}\n{body}\n    {END}\n\n\n_ = exercises.check(\"{label}\", f)")
+    cell = _code(src, count, [_stream(f"exercise {label} (a title): correct\n")])
+    cell["metadata"] = {"csnap_exercise": label, "jupyter": {"source_hidden": True}}
+    return cell
+
+
 def _good_notebook():
     return {
         "metadata": {"kernelspec": {"name": KERNEL, "display_name": "Python 3"}},
@@ -237,7 +284,8 @@ def _good_notebook():
             _md("## 2. Second"),
             _md("## Summary\n- done"),
             _md("## Exercises"),
-            _code("def check_x(answer):\n    return answer == 1", 3),
+            _code("from csnap_lib import exercises", 3),
+            *[_exercise(f"07.{k}", 3 + k, code=k < 3) for k in (1, 2, 3)],
             _md("## Check your understanding\n1. why?"),
             _md("## References\n- the paper"),
         ],
@@ -246,7 +294,8 @@ def _good_notebook():
 
 def _all_problems(nb, stem="07_a_title", n_bytes=1000):
     return (skeleton_problems(nb, stem) + kernel_problems(nb) + execution_problems(nb)
-            + setup_cell_problems(nb) + size_problems(nb, n_bytes) + path_problems(nb))
+            + setup_cell_problems(nb) + size_problems(nb, n_bytes) + path_problems(nb)
+            + exercise_problems(nb, stem))
 
 
 def test_checks_accept_a_good_notebook():
@@ -257,10 +306,21 @@ def test_checks_accept_a_good_notebook():
     (lambda nb: nb["cells"][0].update(source="# 7 · A title"), "must start with '# 07 · '"),
     (lambda nb: nb["cells"].pop(1), "must mention 'You will'"),
     (lambda nb: nb["cells"][5].update(source="## 3. Second"), "must run 1, 2, 3"),
-    (lambda nb: nb["cells"].pop(9), "missing heading '## Check your understanding'"),
+    (lambda nb: nb["cells"].pop(12), "missing heading '## Check your understanding'"),
     (lambda nb: nb["cells"].insert(3, nb["cells"].pop(6)), "before '## Summary'"),
-    (lambda nb: nb["cells"].insert(6, nb["cells"].pop(10)), "must appear in this order"),
-    (lambda nb: nb["cells"][8].update(source="answer = None"), "no check_...() helper"),
+    (lambda nb: nb["cells"].insert(6, nb["cells"].pop(13)), "must appear in this order"),
+    (lambda nb: nb["cells"].pop(9), "at least 3 expected"),
+    (lambda nb: nb["cells"][9].update(source="def f():\n    return 1"), "needs one"),
+    (lambda nb: nb["cells"][9]["metadata"].pop("jupyter"), "must be collapsed"),
+    (lambda nb: nb["cells"][9].update(outputs=[_stream("exercise 07.1 (a title): not quite. Hint: h\n")]),
+     "must say 'correct'"),
+    (lambda nb: nb["cells"][9].update(source=nb["cells"][9]["source"].replace("check(\"07.1\"", "check(\"07.2\"")),
+     "must call exercises.check"),
+    (lambda nb: [nb["cells"][k]["metadata"].update(csnap_exercise=f"06.{k}") for k in (9,)], "must start with '07'"),
+    (lambda nb: [nb["cells"][k].update(source=nb["cells"][k]["source"].replace("    y = 2 * x\n    return y", "    return 3"))
+                 for k in (9, 10)], "at least 2"),
+    (lambda nb: nb["cells"][4]["outputs"].append(_stream("not quite: expected 0.667\n")), "expected value"),
+    (lambda nb: nb["cells"][4].update(source=f"{BEGIN}\nx = 1\n{END}"), "outside an exercise cell"),
     (lambda nb: nb["metadata"]["kernelspec"].update(name="python3"), "kernelspec name"),
     (lambda nb: nb["cells"][4].update(execution_count=None), "never executed"),
     (lambda nb: nb["cells"][4].update(execution_count=5), "execution counts must be 1, 2, 3"),
