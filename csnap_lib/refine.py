@@ -1,4 +1,4 @@
-"""CenterSnap-R: point-to-plane ICP refinement of a detection's pose against the depth image (notebook ``09``).
+"""CenterSnap-R: point-to-plane ICP refinement of a detection's pose against the depth image (notebook ``10``).
 
 The paper (Sec. IV, "CenterSnap-R") refines the regressed pose with "a standard point-to-plane iterative
 pose refinement between the projected canonical pointclouds in the 3D space and the depth-map". The official
