@@ -113,7 +113,8 @@ def exercise_problems(nb, stem: str) -> list[str]:
 
     Each exercise cell (metadata ``csnap_exercise``) holds one ``### BEGIN/END SOLUTION`` block and calls
     ``exercises.check``; at least two are code the student writes (a ``def`` whose body is the solution); the
-    committed outputs say "correct" for every one; no checker output shows an expected value.
+    committed outputs say "correct" for every one; no checker output shows an expected value. An exercise asks for
+    code when its function takes inputs (``def f(x, ...)``); ``def answer_1():`` asks for a value.
     """
     problems = []
     cells = nb.get("cells", [])
@@ -132,10 +133,7 @@ def exercise_problems(nb, stem: str) -> list[str]:
             problems.append(f"cell {i}: exercise {label} must call exercises.check({label!r}, ...)")
         if not c["metadata"].get("jupyter", {}).get("source_hidden"):
             problems.append(f"cell {i}: exercise {label} must be collapsed (jupyter.source_hidden)")
-        body = src[src.index(BEGIN) + len(BEGIN):src.index(END)]
-        head = src[:src.index(BEGIN)]
-        if re.search(r"^def \w+\(", head, re.M) and not re.search(r"^\s*return [^\n]*$", body.strip(), re.S) \
-                or len([ln for ln in body.splitlines() if ln.strip() and not ln.strip().startswith("#")]) > 1:
+        if re.search(r"^def \w+\(\s*[A-Za-z_*]", src[:src.index(BEGIN)], re.M):  # a function of inputs
             code_ex += 1
         verdicts = VERDICT.findall("".join(_output_texts(c)))
         if [v for lab, v in verdicts if lab == label] != ["correct"]:
@@ -263,8 +261,8 @@ def _stream(text):
 
 
 def _exercise(label, count, code=True):
-    body = "    y = 2 * x\n    return y" if code else "    return 7"
-    src = (f"def f(x=1):\n    {BEGIN}\n{body}\n    {END}\n\n\n_ = exercises.check(\"{label}\", f)")
+    head, body = ("def f(x):", "    return 2 * x") if code else ("def f():", "    return 7")
+    src = (f"{head}\n    {BEGIN}\n{body}\n    {END}\n\n\n_ = exercises.check(\"{label}\", f)")
     cell = _code(src, count, [_stream(f"exercise {label} (a title): correct\n")])
     cell["metadata"] = {"csnap_exercise": label, "jupyter": {"source_hidden": True}}
     return cell
@@ -317,7 +315,7 @@ def test_checks_accept_a_good_notebook():
     (lambda nb: nb["cells"][9].update(source=nb["cells"][9]["source"].replace("check(\"07.1\"", "check(\"07.2\"")),
      "must call exercises.check"),
     (lambda nb: [nb["cells"][k]["metadata"].update(csnap_exercise=f"06.{k}") for k in (9,)], "must start with '07'"),
-    (lambda nb: [nb["cells"][k].update(source=nb["cells"][k]["source"].replace("    y = 2 * x\n    return y", "    return 3"))
+    (lambda nb: [nb["cells"][k].update(source=nb["cells"][k]["source"].replace("def f(x):", "def f():"))
                  for k in (9, 10)], "at least 2"),
     (lambda nb: nb["cells"][4]["outputs"].append(_stream("not quite: expected 0.667\n")), "expected value"),
     (lambda nb: nb["cells"][4].update(source=f"{BEGIN}\nx = 1\n{END}"), "outside an exercise cell"),

@@ -147,6 +147,6 @@ def draw_predictions(rgb, detections, K, scene: dict | None = None, ax=None, tit
     ax.set_ylim(h - 0.5, -0.5)
     ax.axis("off")
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
     return ax
 
