@@ -56,7 +56,7 @@ lab: setup
 # tests, every notebook (a wrong solution fails it) and every student copy in one pytest run, two at a time
 test: setup student
 	$(FAST) $(RUN) $(PY) -m csnap_lib.train --preset tiny --quick-eval 0
-	$(FAST) $(ONE_THREAD) $(RUN) CSNAP_EXPECT_SOLVED=1 $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 --durations=12 \
+	$(FAST) $(ONE_THREAD) $(RUN) CSNAP_EXPECT_SOLVED=1 $(PY) -m pytest -q -n 2 --nbmake --nbmake-timeout=900 --durations=30 \
 	  tests notebooks student
 
 # the student copies: student/NN_*.ipynb with every solution replaced by a stub (git-ignored)
