@@ -8,6 +8,12 @@ import pytest
 from csnap_lib import exercises
 
 
+@pytest.fixture(autouse=True)
+def _as_a_student(monkeypatch):
+    """These tests check what a student sees; ``make test`` sets CSNAP_EXPECT_SOLVED=1 for the notebooks."""
+    monkeypatch.delenv(exercises.EXPECT_ENV, raising=False)
+
+
 @exercises.exercise("99.1", "a square", "multiply the number by itself")
 def _square(answer):
     return answer == 49
