@@ -80,42 +80,43 @@ def drop_ellipses(depth: np.ndarray, centres_v, centres_u, rng: np.random.Genera
 NOISE_STAGES = ("gradient dropout", "border ellipses", "random dropout", "correlated noise", "border ellipses again")
 
 
-def noise_stages(depth, rng: np.random.Generator, strength: float = 1.0) -> list:
-    """The depth image after each stage of :func:`add_depth_noise`: ``[(stage name, (H, W) float32), ...]``
-    in the order of :data:`NOISE_STAGES` (notebook 03 shows them one by one).
-
-    ``depth`` (H, W) float metres (0 or NaN = missing); the last image is what :func:`add_depth_noise`
-    returns for the same ``rng`` state. ``strength`` scales the ellipse counts and the correlated noise.
-    """
+def _corrupt(depth, rng: np.random.Generator, strength: float, stages: list | None) -> np.ndarray:
+    """The five stages on a float32 copy of ``depth``; with a ``stages`` list, a copy after each is appended."""
     d = np.asarray(depth)
     if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
         raise ValueError(f"add_depth_noise: expected float depth (H, W) in metres, got {d.shape} {d.dtype}")
     d = np.nan_to_num(d.astype(np.float32), nan=0.0)
+
+    def done(k: int) -> None:
+        if stages is not None:
+            stages.append((NOISE_STAGES[k], d.copy()))
+
     if strength <= 0:
-        return [(name, d.copy()) for name in NOISE_STAGES]
+        for k in range(len(NOISE_STAGES)):
+            done(k)
+        return d
     h, w = d.shape
     area = (h * w) / (REF_H * REF_W)
     px = REF_W / w  # one pixel here is this many reference pixels wide
-    out = []
 
     # 1. gradient dropout
     g = _grad_mag(d)
     thr = rng.gamma(0.8, 0.8, size=100).mean() * UNIT_M * px
     d[g > thr] = 0.0
-    out.append((NOISE_STAGES[0], d.copy()))
+    done(0)
     # 2. border ellipses on steep pixels
     g = _grad_mag(d)
     cv, cu = _nonzero(g > 0.1 * UNIT_M * px)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(1000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.75, 0.75)
-    out.append((NOISE_STAGES[1], d.copy()))
+    done(1)
     # 3. random dropout at valid pixels
     cv, cu = _nonzero(d > 0)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(3000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.8, 0.8)
-    out.append((NOISE_STAGES[2], d.copy()))
+    done(2)
     # 4. correlated Gaussian noise
     gh, gw = max(2, h // 40), max(2, w // 40)
     grid = rng.normal(0.0, 0.05 * UNIT_M * strength, size=(gh, gw)).astype(np.float32)
@@ -123,20 +124,33 @@ def noise_stages(depth, rng: np.random.Generator, strength: float = 1.0) -> list
     valid = d > 0
     d[valid] += noise[valid]
     d[d < 0] = 0.0
-    out.append((NOISE_STAGES[3], d.copy()))
+    done(3)
     # 5. border ellipses again, on everything closer than 20 units
     cv, cu = _nonzero(d < 20 * UNIT_M)
     if len(cv):
         pick = rng.integers(0, len(cv), size=rng.poisson(1000 * area * strength))
         drop_ellipses(d, cv[pick], cu[pick], rng, 0.75, 0.75)
-    out.append((NOISE_STAGES[4], d))
-    return out
+    done(4)
+    return d
+
+
+def noise_stages(depth, rng: np.random.Generator, strength: float = 1.0) -> list:
+    """The depth image after each stage of :func:`add_depth_noise`: ``[(stage name, (H, W) float32), ...]``
+    in the order of :data:`NOISE_STAGES` (notebook 03 shows them one by one).
+
+    ``depth`` (H, W) float metres (0 or NaN = missing); the last image is what :func:`add_depth_noise`
+    returns for the same ``rng`` state. ``strength`` scales the ellipse counts and the correlated noise.
+    """
+    stages: list = []
+    _corrupt(depth, rng, strength, stages)
+    return stages
 
 
 def add_depth_noise(depth, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
     """Return a corrupted copy of a metric depth image (H, W) float32 (0 = missing) (notebook 03).
 
     ``strength`` scales the numbers of dropped ellipses and the correlated noise (0 returns a copy).
-    The five stages are :func:`noise_stages`; training (notebook 07) applies them to every input depth.
+    The five stages are :func:`noise_stages`; training (notebook 07) applies them to every input depth, so
+    this path keeps no copies of the stages.
     """
-    return noise_stages(depth, rng, strength)[-1][1]
+    return _corrupt(depth, rng, strength, None)
