@@ -67,11 +67,6 @@ def exercise(label: str, title: str, hint: str, takes: str = "value"):
     return register
 
 
-def registered() -> list[str]:
-    """Labels of the exercises registered so far, in registration order."""
-    return list(_REGISTRY)
-
-
 def _verdict(ex: Exercise, answer) -> tuple[str, str]:
     """``("correct" | "not quite" | "not attempted", detail)`` for one answer."""
     try:
@@ -108,12 +103,6 @@ def check(label: str, answer) -> bool:
     return verdict == "correct"
 
 
-def check_all(answers: dict) -> None:
-    """:func:`check` each ``{label: answer}``; prints the verdicts and a count, returns nothing."""
-    results = [check(label, answer) for label, answer in answers.items()]
-    print(f"{sum(results)} of {len(results)} correct")
-
-
 # ---- student copies ---------------------------------------------------------------------------------
 def _solution_cells(nb) -> list[int]:
     """Indices of the code cells that hold a solution block."""
@@ -140,8 +129,7 @@ def student_copy(nb):
         cell.outputs, cell.execution_count = [], None
         cell.metadata.pop("jupyter", None)  # show the stub, not a collapsed cell
         nb.cells[i] = cell
-    for key in ("widgets",):
-        nb.metadata.pop(key, None)
+    nb.metadata.pop("widgets", None)  # saved widget state would show the solved notebook's widgets
     return nb
 
 
@@ -167,6 +155,7 @@ def main(argv=None) -> int:
     """``python -m csnap_lib.exercises student [--out DIR]``: the student copies of ``notebooks/NN_*.ipynb``."""
     import argparse
 
+    from csnap_lib.cli import output_dir_problem
     from csnap_lib.paths import REPO_ROOT
 
     parser = argparse.ArgumentParser(prog="python -m csnap_lib.exercises", description=__doc__.split("\n")[0])
@@ -174,6 +163,8 @@ def main(argv=None) -> int:
     st = sub.add_parser("student", help="write the student copies (solutions replaced by stubs)")
     st.add_argument("--out", default=str(REPO_ROOT / "student"), help="output folder (default: student/)")
     args = parser.parse_args(argv)
+    if output_dir_problem(args.out):
+        parser.error(f"argument --out: {output_dir_problem(args.out)}")
     notebooks = sorted((REPO_ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
     written = write_student_copies(notebooks, args.out)
     for p in written:
@@ -182,4 +173,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from csnap_lib.cli import run_cli
+
+    sys.exit(run_cli(main))

@@ -109,3 +109,13 @@ def test_the_student_copy_of_each_notebook_holds_no_solution(path, tmp_path):
         else:
             assert a.source == b.source
     assert stubs >= 2, f"{path.name}: {stubs} exercises stubbed, at least 2 expected"
+
+
+def test_the_student_command_refuses_a_file_as_its_folder(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "x").write_text("a file")
+    done = subprocess.run([sys.executable, "-m", "csnap_lib.exercises", "student", "--out", str(tmp_path / "x")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "is a file" in done.stderr and "Traceback" not in done.stderr
