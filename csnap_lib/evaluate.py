@@ -248,8 +248,10 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
             chamfer_cls.append(cid)
     th = metrics.DEFAULT_THRESHOLDS
     out = {}
-    variants = [("direct", direct, "nocs"), ("refined", refined, "nocs"), ("direct_exact_iou", direct, "exact")]
-    for name, res, mode in variants if refine_poses else variants[::2]:
+    variants = [("direct", direct, "nocs"), ("direct_exact_iou", direct, "exact")]
+    if refine_poses:
+        variants.insert(1, ("refined", refined, "nocs"))
+    for name, res, mode in variants:
         iou_aps, pose_aps, _, _ = metrics.nocs_map(res, th["degree"], th["shift"], th["iou"], iou_mode=mode,
                                                    progress=False)
         summary = metrics.summarize(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"])
@@ -287,8 +289,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
                                            else "CenterSnap-R (ICP)")
     table += "\n\n" + metrics.chamfer_table_markdown(
         cd_cls, title=f"Ours ({cfg.name} {split}), direct",
-        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None and cd_ref_cls is not None
-        else None) + "\n"
+        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None else None) + "\n"
     (out_dir / "table.md").write_text(table)
     folder = out_dir.resolve()
     out["outputs"] = {"folder": str(folder.relative_to(REPO_ROOT) if folder.is_relative_to(REPO_ROOT) else folder),

@@ -82,7 +82,8 @@ def sample_camera(rng: np.random.Generator) -> np.ndarray:
 
     Distance uniform in :data:`CAMERA_DISTANCE_M` (m) from a look-at point jittered around the table centre
     (a few cm), elevation uniform in :data:`CAMERA_ELEVATION_DEG`, azimuth uniform; the image's up is the
-    world's +y (``geometry.look_at``). Draws five numbers (then three for the jitter) from ``rng``, in a fixed order.
+    world's +y (``geometry.look_at``). Draws from ``rng`` in a fixed order: distance, elevation, azimuth, then
+    the three numbers of the jitter (notebook 03's checker replays them).
     """
     dist = rng.uniform(*CAMERA_DISTANCE_M)
     elev = np.radians(rng.uniform(*CAMERA_ELEVATION_DEG))

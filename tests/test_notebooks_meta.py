@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from csnap_lib.exercises import BEGIN, END
+
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
 
@@ -104,7 +106,6 @@ def skeleton_problems(nb, stem: str) -> list[str]:
 
 
 MIN_EXERCISES, MIN_CODE_EXERCISES = 3, 2
-BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
 VERDICT = re.compile(r"^exercise (\d\d\.\d+) \(.*\): (correct|not quite|not attempted)", re.M)
 
 
