@@ -21,6 +21,7 @@ import numpy as np
 
 CLASS_NAMES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
 CATEGORY_NAMES = CLASS_NAMES[1:]
+NUM_CLASSES = len(CLASS_NAMES)  # 7: background + the six categories
 SYMMETRIC_CLASS_IDS = (1, 2, 4)  # bottle, bowl, can
 FACING_CLASS_IDS = (3, 5, 6)  # camera, laptop, mug: the way they face (facing_angle_deg) is part of the pose
 MUG_CLASS_ID = 6
