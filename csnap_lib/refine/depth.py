@@ -1,0 +1,142 @@
+"""The observed side of CenterSnap-R: the depth image checked, lifted to 3D, its normals, and the model's box
+in it (notebook ``10``).
+
+:func:`estimate_normals` gives the depth image's surface normals; the private helpers check a depth image and
+its intrinsics, back-project pixels to the camera frame, and find the model's (enlarged) box and the pixel
+rectangle it covers. :func:`_observed_points` combines them into the observed points (with normals) that the
+ICP (:mod:`.icp`) and the yaw search (:mod:`.yaw`) fit the model to; the shape fit (:mod:`.shape_fit`) takes
+its own points from the same box.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import geometry
+
+
+# ----------------------------------------------------------------------------------------- depth image
+def _check_depth_k(depth, K, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``depth`` (H, W) as float64 metres (non-finite values set to 0, missing) and ``K`` as a float64 (3, 3);
+    a ValueError that names ``where`` for anything else."""
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"{where}: expected depth of shape (H, W), got {d.shape}")
+    if not np.issubdtype(d.dtype, np.floating):
+        raise ValueError(f"{where}: expected float depth in metres, got dtype {d.dtype}")
+    d = np.where(np.isfinite(d), d, 0.0).astype(np.float64)
+    if np.nanmax(d, initial=0.0) > 100.0:
+        raise ValueError(f"{where}: depth values up to {d.max():.1f}; expected metres (millimetres given?)")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"{where}: expected a finite 3x3 K, got shape {K.shape}")
+    return d, K
+
+
+def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarray:
+    """Every pixel lifted to the camera frame (H, W, 3); missing depth gives z = 0. With ``rect`` =
+    ``(v0, v1, u0, u1)`` only that rectangle of the image, (v1 - v0, u1 - u0, 3)."""
+    h, w = depth.shape
+    v0, v1, u0, u1 = (0, h, 0, w) if rect is None else rect
+    crop = depth[v0:v1, u0:u1]
+    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # pixel coordinates, each (v1 - v0, u1 - u0)
+    x = (u - K[0, 2]) / K[0, 0] * crop
+    y = (v - K[1, 2]) / K[1, 1] * crop
+    return np.stack([x, y, crop], axis=-1)
+
+
+def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
+    """Unit surface normals (H, W, 3) from a depth image, pointing towards the camera (notebook 10).
+
+    The normal at a pixel is the cross product of the central differences of its back-projected
+    neighbours (left/right and up/down). It is zero where a neighbour has no depth or where the depth
+    jumps by more than ``max_rel_jump`` times the pixel's depth (an object silhouette), and on the border.
+    """
+    d, K = _check_depth_k(depth, K, "estimate_normals")
+    P = _backproject_image(d, K)  # (H, W, 3)
+    normals = np.zeros_like(P)
+    if d.shape[0] < 3 or d.shape[1] < 3:
+        return normals
+    c = d[1:-1, 1:-1]
+    left, right, up, down = d[1:-1, :-2], d[1:-1, 2:], d[:-2, 1:-1], d[2:, 1:-1]
+    ok = (c > 0) & (left > 0) & (right > 0) & (up > 0) & (down > 0)
+    tol = max_rel_jump * c
+    for nb in (left, right, up, down):
+        ok &= np.abs(nb - c) <= tol
+    du = P[1:-1, 2:] - P[1:-1, :-2]  # (H-2, W-2, 3) along image x
+    dv = P[2:, 1:-1] - P[:-2, 1:-1]  # along image y (down)
+    n = np.cross(dv, du)  # dv x du points towards the camera for a surface facing it
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    ok &= norm[..., 0] > 0
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-30), 0.0)
+    # a normal must face the camera: n . p < 0 (flip the rare ones that do not)
+    flip = np.sum(n * P[1:-1, 1:-1], axis=-1) > 0
+    n[flip] *= -1
+    normals[1:-1, 1:-1] = n
+    return normals
+
+
+# ------------------------------------------------------------------------------------- the model's box
+def _box_of(points_canon: np.ndarray, s: float, margin: float, pad: float = 0.0):
+    """Centre (3,) and half extents (3,) (metres, object frame) of the model's box, scaled by ``margin``
+    and then grown by ``pad`` metres on every side."""
+    lo, hi = points_canon.min(axis=0), points_canon.max(axis=0)
+    centre = s * (lo + hi) / 2.0
+    half = s * (hi - lo) / 2.0 * margin + pad + 1e-6
+    return centre, half
+
+
+def _inside_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndarray, half: np.ndarray):
+    local = (points - t) @ R - centre  # camera -> (scaled) canonical frame: R^T (p - t)
+    return np.all(np.abs(local) <= half, axis=-1)
+
+
+def _box_pixel_rect(R, t, centre, half, K, shape):
+    """Integer pixel rectangle (v0, v1, u0, u1), half-open, covering the box corners' projections."""
+    corners = geometry.box_corners(2.0 * half) + centre  # (8, 3) in the scaled canonical frame
+    cam = corners @ R.T + t  # (8, 3)
+    h, w = shape
+    if np.any(cam[:, 2] <= 1e-6):  # the box reaches behind the camera: use the whole image
+        return 0, h, 0, w
+    uv = cam @ K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int)
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+    return max(v0, 0), min(v1, h), max(u0, 0), min(u1, w)
+
+
+# ------------------------------------------------------------------------------------- observed points
+def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist: float,
+                     any_yaw: bool = False):
+    """The observed points of the depth image that may belong to the posed model, with their normals.
+
+    Back-projects the valid pixels of the rectangle the model's box (scaled by ``crop_margin``, grown by
+    ``max_corr_dist``; with ``any_yaw`` widened in x and z so that it holds the box turned by any angle about
+    its up axis) covers in the image, at most about 8000 of them, and keeps those inside that box.
+    Returns ``(Q (n, 3), N (n, 3), pixel step, box centre, box half extents)``, or None (fewer than 6 points).
+    """
+    # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
+    # can never be a correspondence of a model point inside it
+    centre, half = _box_of(P, s, crop_margin, pad=max_corr_dist)
+    if any_yaw:
+        r = float(np.hypot(half[0] + abs(centre[0]), half[2] + abs(centre[2])))
+        centre, half = np.array([0.0, centre[1], 0.0]), np.array([r, half[1], r])
+    v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
+    if v1 <= v0 or u1 <= u0:
+        return None
+    pts = _backproject_image(d, K, (v0, v1, u0, u1))  # (h, w, 3) the crop in the camera frame
+    pad = 1  # normals need one pixel of context around the crop
+    pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
+    K_pad = K.copy()
+    K_pad[0, 2] -= pu0
+    K_pad[1, 2] -= pv0
+    nrm = estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+    keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
+    step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
+    keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
+    Q, N = pts[keep], nrm[keep]  # (n, 3) each
+    Q_in = _inside_box(Q, R, t, centre, half)
+    Q, N = Q[Q_in], N[Q_in]
+    if len(Q) < 6:
+        return None
+    return Q, N, step, centre, half

@@ -1,0 +1,392 @@
+"""CenterSnap-R's point-to-plane ICP: one detection's pose refined against the depth image (notebook ``10``).
+
+:func:`refine_pose` runs steps 1 to 6 of the package docstring (:mod:`csnap_lib.refine`) and returns a
+:class:`RefineResult`. The building blocks are here too: the model points the camera sees (a coarse z-buffer
+and the observed depth as occluder), the canonical cloud's normals, the robust pose score that keeps the result
+never worse than the input (:func:`_pose_cost`, also the yaw search's), and the small rotation helpers.
+
+Paper vs. code: the paper (Sec. IV) names "a standard point-to-plane iterative pose refinement" and gives no
+details; the official code does not contain it. The choices here (visibility, normal-compatible pairs, a
+shrinking gate, Huber weights, Levenberg-Marquardt damping, a rotation cap, the never-worse score) are the
+course's own.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .. import geometry
+from .depth import _check_depth_k, _observed_points
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """The outcome of :func:`refine_pose` (notebook 10).
+
+    ``R`` (3, 3) and ``t`` (3,) are the refined pose (the input pose when the refinement did not lower the
+    cost: then ``accepted`` is False). ``n_inliers`` counts the model points with an observed point within
+    ``max_corr_dist`` at the returned pose; ``rmse_before`` / ``rmse_after`` are the point-to-plane RMSE (m)
+    of those inlier pairs at the input and the returned pose. ``converged`` tells whether the updates became
+    negligible before ``iterations`` ran out. ``yaw_turn_deg`` is the turn about the object's up axis that
+    :func:`yaw_search` chose before the ICP (0 for :func:`refine_pose`).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    n_inliers: int
+    rmse_before: float
+    rmse_after: float
+    converged: bool
+    accepted: bool = True
+    yaw_turn_deg: float = 0.0
+
+
+# ------------------------------------------------------------------------------------- building blocks
+def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, occl_tol: float) -> np.ndarray:
+    """Boolean (P,) of model points the camera sees: near the front of their z-buffer cell, not occluded.
+
+    The cell size is chosen so that the projected cloud covers about P/8 cells (a few front points each).
+    """
+    z = X[:, 2]
+    vis = z > 1e-6
+    if not np.any(vis):
+        return vis
+    uv = X[vis] @ K.T
+    uv = uv[:, :2] / uv[:, 2:3]  # (P', 2)
+    extent = np.maximum(uv.max(axis=0) - uv.min(axis=0), 1.0)
+    cell = max(np.sqrt(extent[0] * extent[1] / max(len(uv) / 8.0, 1.0)), 1.0)
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)  # (P', 2)
+    key = ij[:, 1] * (int(extent[0] / cell) + 2) + ij[:, 0]
+    zmin = np.full(key.max() + 1, np.inf)
+    np.minimum.at(zmin, key, z[vis])
+    front = z[vis] <= zmin[key] + thickness
+    # occlusion by something closer in the observed depth at the point's own pixel
+    h, w = depth.shape
+    px = np.round(uv).astype(np.int64)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    observed = np.zeros(len(px))
+    observed[inside] = depth[px[inside, 1], px[inside, 0]]
+    occluded = (observed > 0) & (observed < z[vis] - occl_tol)
+    out = np.zeros(len(X), dtype=bool)
+    out[np.flatnonzero(vis)] = front & ~occluded
+    return out
+
+
+_NORMALS_CACHE: dict = {}  # the last few clouds' normals: yaw_search refines one cloud from several starts
+
+
+def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
+    """Unoriented unit normals (P, 3) of a point cloud (the least-variance direction of each point's k-NN)
+    and the cloud's noise level: the median RMS distance of a neighbourhood from its best-fit plane.
+
+    The result (read-only) is remembered for the last 8 clouds, keyed by their bytes (about 25 ms per 1024-point
+    cloud on 2 cores, several times per object in :func:`yaw_search`)."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    key = (points.shape, int(k), hashlib.blake2b(points.tobytes(), digest_size=16).digest())
+    if key in _NORMALS_CACHE:
+        return _NORMALS_CACHE[key]
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k)  # (P, k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)  # (P, k, 3)
+    cov = np.einsum("pki,pkj->pij", nb, nb) / k  # (P, 3, 3)
+    vals, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    normals = np.ascontiguousarray(vecs[:, :, 0])
+    normals.setflags(write=False)
+    result = (normals, float(np.median(np.sqrt(np.maximum(vals[:, 0], 0.0)))))
+    if len(_NORMALS_CACHE) >= 8:
+        _NORMALS_CACHE.pop(next(iter(_NORMALS_CACHE)))
+    _NORMALS_CACHE[key] = result
+    return result
+
+
+def _huber(r: np.ndarray, delta: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= delta, 0.5 * r * r, delta * (a - 0.5 * delta))
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation of axis-angle vector ``w`` (3,)."""
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
+
+
+def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.ndarray:
+    """``R`` turned back along the geodesic to ``R_ref`` so that it is at most ``max_angle`` (rad) away."""
+    w = Rotation.from_matrix(R @ R_ref.T).as_rotvec()  # axis-angle of the turn from R_ref to R
+    angle = float(np.linalg.norm(w))
+    if angle <= max_angle:
+        return R
+    return _exp_so3(w * (max_angle / angle)) @ R_ref
+
+
+# -------------------------------------------------------------------------------------- the pose score
+def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_tol: float) -> float:
+    """The share of the posed model points ``X`` (P, 3) that float in space the camera sees through: the
+    nearest observed surface at their pixel and its 8 neighbours lies more than ``free_space_tol`` (m) behind
+    them. The neighbours count so that a point on the model's silhouette, whose pixel rounds onto the
+    background, does not."""
+    z = np.maximum(X[:, 2], 1e-6)
+    u = np.round(X[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.round(X[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+    h, w = depth.shape
+    inside = (X[:, 2] > 1e-6) & (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
+    # the nearest surface seen at the point's pixel and its 8 neighbours (missing depth: none)
+    seen = np.full(len(X), -np.inf)
+    closest = np.full(int(inside.sum()), np.inf)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            z_nb = depth[v[inside] + dv, u[inside] + du]
+            closest = np.minimum(closest, np.where(z_nb > 0, z_nb, np.inf))
+    seen[inside] = closest
+    floating = np.isfinite(seen) & (seen > X[:, 2] + free_space_tol)
+    return float(floating.mean())
+
+
+def _pose_cost(P, Nm, s, R, t, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
+               depth=None, K=None, free_space_weight: float = 0.0, free_space_tol: float = 0.02,
+               per_point: bool = False):
+    """How badly the posed model ``R (s P) + t`` (normals ``Nm``) explains the observed points ``Qc`` (normals
+    ``Nc``): the mean truncated Huber point-to-plane residual of every observed point to its nearest model
+    point with a compatible normal. The observed set is fixed, so a pose cannot lower the cost by hiding
+    model points. With ``free_space_weight`` > 0 (needs ``depth`` and ``K``) the share of model points that
+    float in space the camera sees through (the observed depth at their pixel and at its 8 neighbours lies more
+    than ``free_space_tol`` behind them) is added, ``free_space_weight`` times the truncated residual each."""
+    X = (s * P) @ R.T + t  # (P, 3)
+    NX = Nm @ R.T
+    dist, idx = cKDTree(X).query(Qc, k=min(2, len(X)), distance_upper_bound=max_corr_dist)  # (n, 2)
+    if dist.ndim == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    ok = np.isfinite(dist)
+    ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= normal_cos
+    first = np.argmax(ok, axis=1)
+    has = ok[np.arange(len(Qc)), first]
+    j = idx[np.arange(len(Qc)), first][has]
+    r = np.einsum("ij,ij->i", Nc[has], X[j] - Qc[has])
+    truncated = float(_huber(np.array(max_corr_dist), huber))
+    each = np.full(len(Qc), truncated)
+    each[has] = np.minimum(_huber(r, huber), truncated)
+    cost = float(each.mean())
+    free = 0.0
+    if free_space_weight > 0:
+        free = free_space_weight * truncated * _floating_share(X, depth, K, free_space_tol)
+    if per_point:
+        return each, free
+    return cost + free
+
+
+# --------------------------------------------------------------------------------------------- the ICP
+def _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin, max_corr_dist, huber,
+                       max_rotation_deg, exclude_mask):
+    """:func:`refine_pose`'s inputs checked and converted: ``(P (P, 3), R0 (3, 3), t0 (3,), s, depth (H, W),
+    K (3, 3), valid (H, W) bool)``, all float64; ``valid`` marks the pixels with depth not in ``exclude_mask``."""
+    P = np.asarray(points_canon, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 3 or not np.all(np.isfinite(P)):
+        raise ValueError(f"refine_pose: points_canon must be finite (P, 3) with P >= 3, got {P.shape}")
+    R0 = np.asarray(R, dtype=np.float64)
+    if R0.shape != (3, 3) or not geometry.is_rotation(R0, atol=1e-4):
+        raise ValueError(f"refine_pose: R must be a 3x3 rotation (orthonormalise with geometry.svd_plus), "
+                         f"got shape {R0.shape}")
+    t0 = np.asarray(t, dtype=np.float64).reshape(-1)
+    if t0.shape != (3,) or not np.all(np.isfinite(t0)):
+        raise ValueError(f"refine_pose: t must be a finite (3,) translation in metres, got {np.shape(t)}")
+    s = float(s)
+    if not np.isfinite(s) or s <= 0:
+        raise ValueError(f"refine_pose: s must be a positive scale in metres, got {s}")
+    d, K = _check_depth_k(depth, K, "refine_pose")
+    if max_rotation_deg is not None and not (np.isfinite(max_rotation_deg) and max_rotation_deg >= 0):
+        raise ValueError(f"refine_pose: max_rotation_deg must be None or >= 0, got {max_rotation_deg}")
+    for name, v in (("crop_margin", crop_margin), ("max_corr_dist", max_corr_dist), ("huber", huber)):
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"refine_pose: {name} must be positive, got {v}")
+    if int(iterations) < 0:
+        raise ValueError(f"refine_pose: iterations must be >= 0, got {iterations}")
+    valid = d > 0
+    if exclude_mask is not None:
+        ex = np.asarray(exclude_mask, dtype=bool)
+        if ex.shape != d.shape:
+            raise ValueError(f"refine_pose: exclude_mask shape {ex.shape} != depth shape {d.shape}")
+        valid &= ~ex
+    return P, R0, t0, s, d, K, valid
+
+
+@dataclass(frozen=True, eq=False)
+class _IcpProblem:
+    """What every step of one :func:`refine_pose` call needs: the model, the observed points and the
+    thresholds derived from both."""
+
+    P: np.ndarray  # (P, 3) canonical model cloud
+    Nm: np.ndarray  # (P, 3) its unoriented normals, canonical frame
+    s: float  # metric scale (m)
+    d: np.ndarray  # (H, W) depth (m)
+    K: np.ndarray  # (3, 3)
+    Q: np.ndarray  # (n, 3) observed points, camera frame
+    N: np.ndarray  # (n, 3) their normals
+    tree: cKDTree  # over Q
+    Qc: np.ndarray  # the fixed sample of Q that the cost uses
+    Nc: np.ndarray  # its normals
+    thickness: float  # z-buffer: how far behind its cell's front a point is still visible (m)
+    occl_tol: float  # an observed surface this much in front hides a model point (m)
+    gate_floor: float  # the correspondence gate shrinks to this (m)
+    max_corr_dist: float
+    huber: float
+    normal_cos: float = 0.8  # a pair's normals may differ by at most ~37 degrees (rejects e.g. side face vs table)
+
+
+def _icp_problem(P, s, d, K, Q, N, step, max_corr_dist: float, huber: float) -> _IcpProblem:
+    """The :class:`_IcpProblem` of model ``P`` at scale ``s`` against the observed points ``Q`` (normals ``N``),
+    sampled from the depth ``d`` every ``step`` pixels."""
+    Nm, noise = _cloud_normals(P)  # (P, 3) model normals (canonical frame, unoriented), noise level
+    # z-buffer: a point is visible within 15 % of the object size of its cell's front (a cell is several
+    # pixels wide, so an oblique face spans some depth in it), more for a noisy cloud (else only the points
+    # that the noise pushed towards the camera would count, biasing the depth)
+    thickness = s * max(0.15, 10.0 * noise)
+    occl_tol = max(3.0 * max_corr_dist, 0.1 * s)  # an observed surface this much in front hides the point
+    pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
+    gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
+    stride = max(1, len(Q) // 800)  # the cost needs a fixed sample of the observed points, not all of them
+    return _IcpProblem(P, Nm, s, d, K, Q, N, cKDTree(Q), Q[::stride], N[::stride], thickness, occl_tol,
+                       gate_floor, max_corr_dist, huber)
+
+
+def _posed(pb: _IcpProblem, Rm, tm):
+    """Visible posed model points (n, 3) and their normals (n, 3)."""
+    X = (pb.s * pb.P) @ Rm.T + tm  # (P, 3)
+    vis = _visible(X, pb.K, pb.d, pb.thickness, pb.occl_tol)
+    return X[vis], pb.Nm[vis] @ Rm.T
+
+
+def _pairs(pb: _IcpProblem, X, NX, gate):
+    """Model -> observed pairs: the nearest of the 4 nearest observed points with a compatible normal.
+
+    Returns the indices into ``X`` that found a partner and the partners' indices into ``pb.Q``."""
+    dist, idx = pb.tree.query(X, k=min(4, len(pb.Q)), distance_upper_bound=gate)  # (n, 4)
+    ok = np.isfinite(dist)
+    ok &= np.abs(np.einsum("nj,nkj->nk", NX, pb.N[np.minimum(idx, len(pb.Q) - 1)])) >= pb.normal_cos
+    first = np.argmax(ok, axis=1)
+    has = ok[np.arange(len(X)), first]
+    return np.flatnonzero(has), idx[np.arange(len(X)), first][has]
+
+
+def _cost(pb: _IcpProblem, Rm, tm) -> float:
+    """The pose's score (:func:`_pose_cost` on the fixed sample of observed points): lower explains more."""
+    return _pose_cost(pb.P, pb.Nm, pb.s, Rm, tm, pb.Qc, pb.Nc, pb.max_corr_dist, pb.huber, pb.normal_cos)
+
+
+def _stats(pb: _IcpProblem, Rm, tm):
+    """Inlier count and point-to-plane RMSE of the visible model points' pairs within max_corr_dist."""
+    X, NX = _posed(pb, Rm, tm)
+    if len(X) == 0:
+        return 0, float("nan")
+    i, j = _pairs(pb, X, NX, pb.max_corr_dist)
+    r = np.einsum("ij,ij->i", pb.N[j], X[i] - pb.Q[j])
+    return int(len(i)), (float(np.sqrt(np.mean(r**2))) if r.size else float("nan"))
+
+
+_MAX_ROT_STEP = np.radians(5.0)  # trust region of one update's rotation (rad)
+
+
+def _gauss_newton_step(Xi, Qi, Ni, huber: float, gate: float):
+    """One damped Gauss-Newton step of the Huber-weighted point-to-plane residual of the pairs ``Xi`` (model)
+    and ``Qi`` (observed, normals ``Ni``), each (n, 3). Returns the step (6,) (rotation about the pairs'
+    model centre, translation), clipped to the trust region, and that centre (3,)."""
+    c = Xi.mean(axis=0)
+    r = np.einsum("ij,ij->i", Ni, Xi - Qi)  # (n,) point-to-plane residuals
+    wts = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))  # Huber IRLS weights
+    J = np.concatenate([np.cross(Xi - c, Ni), Ni], axis=1)  # (n, 6): d r / d (rotation, translation)
+    H = J.T @ (J * wts[:, None])  # (6, 6)
+    g = J.T @ (wts * r)
+    lever2 = float(np.mean(np.sum((Xi - c) ** 2, axis=1)))
+    # Levenberg-Marquardt damping keeps weakly observed directions (a single visible face, the axis of a
+    # cylinder) still; the step is then clipped to a small trust region.
+    damping = 0.05 * np.diag(np.diag(H)) + 1e-4 * wts.sum() * np.diag([lever2] * 3 + [1.0] * 3)
+    step = -np.linalg.solve(H + damping, g)
+    rot_norm, trans_norm = np.linalg.norm(step[:3]), np.linalg.norm(step[3:])
+    if rot_norm > _MAX_ROT_STEP:
+        step[:3] *= _MAX_ROT_STEP / rot_norm
+    if trans_norm > gate:
+        step[3:] *= gate / trans_norm
+    return step, c
+
+
+def _icp_iterations(pb: _IcpProblem, R0, t0, cost0: float, iterations: int, max_rotation_deg, history):
+    """The ICP loop from ``(R0, t0)`` (score ``cost0``): at most ``iterations`` updates, the gate shrinking
+    from ``max_corr_dist`` to ``gate_floor``, each rotation kept within ``max_rotation_deg`` of ``R0``.
+    Returns ``(best (cost, R, t), last R, last t, last cost, converged)``."""
+    best = (cost0, R0, t0)
+    Rk, tk, cost_k = R0.copy(), t0.copy(), cost0
+    converged = False
+    for k in range(int(iterations)):
+        gate = max(pb.max_corr_dist * 0.75**k, pb.gate_floor)
+        X, NX = _posed(pb, Rk, tk)
+        if len(X) < 6:
+            break
+        i, j = _pairs(pb, X, NX, gate)
+        if len(i) < 6:
+            break
+        step, c = _gauss_newton_step(X[i], pb.Q[j], pb.N[j], pb.huber, gate)
+        Rd = _exp_so3(step[:3])
+        Rk = geometry.svd_plus(Rd @ Rk)
+        tk = Rd @ (tk - c) + c + step[3:]
+        if max_rotation_deg is not None:
+            Rk = _limit_rotation(Rk, R0, np.radians(max_rotation_deg))
+        cost_k = _cost(pb, Rk, tk)
+        if history is not None:
+            history.append({"R": Rk.copy(), "t": tk.copy(), "cost": cost_k, "n_pairs": int(len(i)), "gate": gate})
+        if cost_k < best[0]:
+            best = (cost_k, Rk.copy(), tk.copy())
+        if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5:
+            converged = True
+            break
+    return best, Rk, tk, cost_k, converged
+
+
+def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
+                max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
+                exclude_mask=None, history: list | None = None) -> RefineResult:
+    """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 10).
+
+    ``points_canon`` (P, 3) is the reconstructed canonical cloud, ``(R, t, s)`` the predicted pose and
+    metric scale (``p = R (s p_c) + t``; ``s`` stays fixed), ``depth`` (H, W) float metres with 0 = missing,
+    ``K`` (3, 3). ``exclude_mask`` (H, W) bool marks pixels to ignore (e.g. other objects). ``huber`` is the
+    Huber threshold (m) of the robust weights, ``max_corr_dist`` the largest accepted model-to-observed
+    distance (m). ``max_rotation_deg`` (None: no limit) caps how far the refined rotation may turn away from the
+    input one: ICP is a local method, and a pose whose orientation is already wrong can be fitted more tightly
+    to the depth while turning further from the truth. The default, 2 degrees, was chosen on the course
+    validation split (see docs/experiments.md, "ICP rotation cap"). Returns a :class:`RefineResult` with the
+    refined ``R`` (3, 3) and ``t`` (3,) metres; the returned pose never explains the observed depth worse than
+    the input does (see the package docstring), and without enough observed points the input pose comes back
+    with NaN RMSEs. Pass a list as ``history`` to receive one dict per pose evaluated (``R``, ``t``, ``cost``,
+    ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
+    """
+    P, R0, t0, s, d, K, valid = _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
+                                                   max_corr_dist, huber, max_rotation_deg, exclude_mask)
+    # 1. observed points in the enlarged predicted box, with normals from the depth image
+    unchanged = RefineResult(R0.copy(), t0.copy(), 0, float("nan"), float("nan"), False, False)
+    observed = _observed_points(P, R0, t0, s, d, K, valid, crop_margin, max_corr_dist)
+    if observed is None:
+        return unchanged
+    Q, N, step, centre, half = observed
+    pb = _icp_problem(P, s, d, K, Q, N, step, max_corr_dist, huber)
+
+    cost0 = _cost(pb, R0, t0)
+    if history is not None:
+        history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
+    best, Rk, tk, cost_k, converged = _icp_iterations(pb, R0, t0, cost0, iterations, max_rotation_deg, history)
+
+    cost, Rb, tb = best
+    if iterations and cost_k < cost0 and cost_k <= 1.05 * cost:
+        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
+        cost, Rb, tb = cost_k, Rk, tk
+    accepted = cost < cost0
+    n0, rmse0 = _stats(pb, R0, t0)
+    n_in, rmse = _stats(pb, Rb, tb) if accepted else (n0, rmse0)
+    return RefineResult(Rb.copy(), tb.copy(), n_in, rmse0, rmse, converged, bool(accepted))

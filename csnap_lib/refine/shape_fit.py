@@ -1,0 +1,287 @@
+"""CenterSnap-R's shape fit: a posed detection's shape code and scale fitted to the depth around it
+(notebook ``10``).
+
+:func:`fit_shape` fits one detection, :func:`fit_shapes` the detections of one image in one batch (one
+decoder call per step for all of them); both return :class:`ShapeFitResult` s. The pose stays fixed: Adam
+steps on the code (and a log-scale) lower a truncated observed-to-model distance and a free-space term, with a
+pull towards the network's code.
+
+Paper vs. code: the paper's CenterSnap-R refines the pose only, and the official code has neither; fitting
+the shape to the depth is the course's addition.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import geometry
+from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k
+
+
+@dataclass(frozen=True)
+class ShapeFitResult:
+    """The outcome of :func:`fit_shape` (notebook 10).
+
+    ``code`` (L,) the fitted shape code, ``points_canon`` (P, 3) its decoded canonical points and ``s`` the
+    fitted metric scale (the inputs when the fit did not lower the cost: then ``accepted`` is False).
+    ``cost_before`` / ``cost_after`` are the data cost (observed-to-model term plus free-space term, without
+    the pull towards the predicted code) at the input and at the returned shape; ``n_observed`` counts the
+    observed points the fit used (fewer than ``min_points``, or ``iterations=0``: nothing fitted, the costs NaN),
+    ``observed`` (n, 3) those points in the canonical frame at the input scale (``R^T (q - t) / s``), to look at.
+    """
+
+    code: np.ndarray
+    points_canon: np.ndarray
+    s: float
+    cost_before: float
+    cost_after: float
+    n_observed: int
+    accepted: bool
+    observed: np.ndarray | None = None
+
+
+def _decoder_fn(decoder):
+    """A callable codes (B, L) -> points (B, P, 3) from an auto-encoder (its ``decode``) or a decoder."""
+    fn = getattr(decoder, "decode", decoder)
+    if not callable(fn):
+        raise ValueError(f"fit_shape: decoder must be an auto-encoder or a callable, got {type(decoder).__name__}")
+    return fn
+
+
+def _shape_observation(P, R, t, s, d, K, valid, margin: float, floor: float, max_points: int):
+    """The observed points (canonical frame, divided by ``s``) of the object: the valid pixels whose 3D point
+    lies inside the posed model's box grown by ``margin``, less those within ``floor`` (canonical units) of the
+    box's bottom, where the table is."""
+    centre, half = _box_of(P, s, margin)
+    v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
+    if v1 <= v0 or u1 <= u0:
+        return np.zeros((0, 3))
+    Q = _backproject_image(d, K, (v0, v1, u0, u1))[valid[v0:v1, u0:u1]]  # (n, 3) camera frame
+    Qc = (Q - t) @ R / s  # canonical frame, p_c = R^T (q - t) / s
+    keep = np.all(np.abs(Qc - centre / s) <= half / s, axis=1) & (Qc[:, 1] > P[:, 1].min() + floor)
+    Qc = Qc[keep]
+    if len(Qc) > max_points:  # an even subset, the same on every call
+        Qc = Qc[np.linspace(0, len(Qc) - 1, max_points).round().astype(int)]
+    return Qc
+
+
+def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) -> ShapeFitResult:
+    """Fit the shape code (and the scale) of a posed detection to the depth around it (notebook 10).
+
+    The course's addition to CenterSnap-R: the network's shape code of a novel object is a guess from one image
+    (its Chamfer distance is several times the auto-encoder's own), while the depth shows the visible side of
+    the object. With the pose ``(R, t)`` fixed, ``iterations`` Adam steps (learning rate ``lr``) on the code
+    ``z`` and, with ``fit_scale``, a log-scale ``rho`` (the scale kept between ``1 / (1 + max_scale_change)``
+    and ``1 + max_scale_change`` times the input's) minimise
+
+    - the mean of ``min(dist, trunc)^2 / trunc^2`` from every observed point (canonical frame; the pixels inside
+      the posed box grown by ``margin``, not in ``exclude_mask``, less the table: within ``floor`` of the box's
+      bottom) to the nearest decoded point scaled by ``exp(rho)``: the model must explain what is seen, and an
+      observed point farther than ``trunc`` (canonical units, 1 = the object's diagonal) is an outlier;
+    - ``free_space_weight`` times the mean squared depth (in units of ``trunc`` of the object's size, capped
+      at 1) by which posed model points float in front of the observed surface (more than ``free_space_tol``
+      metres), since the camera sees through that space: the model must not grow into it;
+    - ``reg`` times the mean squared change of the code over the code's mean square: the pull towards the
+      network's guess that keeps the unseen side plausible.
+
+    The result is kept only when the data cost (the first two terms) went down. ``decoder`` is the shape
+    auto-encoder (its ``decode`` is used) or any callable codes ``(B, L)`` -> points ``(B, P, 3)``; its
+    parameters are not changed and get no gradient. The scale is fitted too, since a shape fitted at a wrong
+    scale distorts to cover the points; with ``margin`` 1.1 a shape or scale more than about 10 % too small
+    cannot see its whole object, and the network's scales are closer than that. Returns a
+    :class:`ShapeFitResult` (the fitted code (L,), scale ``s`` in metres, canonical points (P, 3), whether it was
+    accepted). The defaults were chosen on the validation split (see docs/experiments.md, "Shape fitted to the
+    depth").
+    """
+    return fit_shapes(decoder, [code], [(R, t, s)], depth, K, exclude_masks=[exclude_mask], **params)[0]
+
+
+def _check_shape_inputs(codes, poses, exclude_masks, iterations, lr, reg, trunc, free_space_weight,
+                        max_scale_change):
+    """:func:`fit_shapes`' codes and poses checked and converted: ``(z0 (B, L) float32, Rs, ts, ss)``, the
+    B rotations (3, 3), translations (3,) float64 and scales."""
+    z0 = np.asarray(codes, dtype=np.float32)
+    if z0.size == 0 and len(poses) == 0:
+        z0 = z0.reshape(0, max(z0.shape[-1] if z0.ndim == 2 else 1, 1))  # no detections: nothing to fit
+    if z0.ndim != 2 or z0.shape[1] == 0 or not np.all(np.isfinite(z0)):
+        raise ValueError(f"fit_shape: codes must be finite (B, L) vectors, got shape {z0.shape}")
+    if len(poses) != len(z0) or (exclude_masks is not None and len(exclude_masks) != len(z0)):
+        raise ValueError(f"fit_shape: {len(z0)} codes need as many poses and exclude masks, got {len(poses)} and "
+                         f"{None if exclude_masks is None else len(exclude_masks)}")
+    Rs, ts, ss = [], [], []
+    for R, t, sc in poses:
+        R, t, sc = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(-1), float(sc)
+        if R.shape != (3, 3) or not geometry.is_rotation(R, atol=1e-4) or t.shape != (3,) or not (np.isfinite(sc) and sc > 0):
+            raise ValueError(f"fit_shape: needs a rotation R (3, 3), t (3,) and s > 0, got {R.shape}, {t.shape}, {sc}")
+        Rs.append(R), ts.append(t), ss.append(sc)
+    if int(iterations) < 0 or not (lr > 0 and reg >= 0 and trunc > 0 and free_space_weight >= 0
+                                   and 0 <= max_scale_change < 1):
+        raise ValueError("fit_shape: iterations >= 0, lr > 0, reg >= 0, trunc > 0, free_space_weight >= 0 and "
+                         f"0 <= max_scale_change < 1 required, got {iterations}, {lr}, {reg}, {trunc}, "
+                         f"{free_space_weight}, {max_scale_change}")
+    return z0, Rs, ts, ss
+
+
+def _decoder_device(decoder) -> tuple[torch.device, torch.dtype]:
+    """The device and dtype of the decoder's first parameter (the CPU and float32 without parameters)."""
+    parameters = getattr(decoder, "parameters", None)  # a plain callable has none
+    param = next(iter(parameters()), None) if parameters is not None else None
+    return (param.device, param.dtype) if param is not None else (torch.device("cpu"), torch.float32)
+
+
+def _decode(fn, z: torch.Tensor, dev: torch.device, dt: torch.dtype) -> torch.Tensor:
+    """Codes (B, L) float32 decoded by ``fn`` on its device: points (B, P, 3) float32 on the CPU."""
+    return fn(z.to(dev, dt)).float().cpu()
+
+
+@dataclass(frozen=True, eq=False)
+class _ShapeBatch:
+    """The fitted objects of one image as tensors: their observed points, poses, the depth and the cost's
+    parameters (what :func:`_data_cost` needs besides the codes and log-scales)."""
+
+    fn: Any  # the decoder: codes (J, L) -> points (J, P, 3)
+    dev: torch.device
+    dt: torch.dtype
+    q: torch.Tensor  # (J, n, 3) observed points (canonical frame at the input scale), zero-padded
+    mask: torch.Tensor  # (J, n) 1 for a real point, 0 for padding
+    count: torch.Tensor  # (J,) real points per object
+    Rt: torch.Tensor  # (J, 3, 3)
+    tt: torch.Tensor  # (J, 3)
+    st: torch.Tensor  # (J,) input scales (m)
+    dep: torch.Tensor  # (H, W) depth (m)
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    trunc: float
+    free_space_weight: float
+    free_space_tol: float
+
+
+def _shape_batch(fn, dev, dt, obs, idx, Rs, ts, ss, d, Kc, trunc, free_space_weight, free_space_tol) -> _ShapeBatch:
+    """The :class:`_ShapeBatch` of the objects ``idx`` (their observed points ``obs[b]``, poses ``Rs[b], ts[b],
+    ss[b]``) in the depth ``d`` (H, W) with intrinsics ``Kc``."""
+    n = max(len(obs[b]) for b in idx)
+    q = torch.zeros(len(idx), n, 3)
+    mask = torch.zeros(len(idx), n)
+    for j, b in enumerate(idx):
+        q[j, :len(obs[b])] = torch.from_numpy(obs[b].astype(np.float32))
+        mask[j, :len(obs[b])] = 1.0
+    count = mask.sum(dim=1)  # (J,)
+    Rt = torch.from_numpy(np.stack([Rs[b] for b in idx]).astype(np.float32))  # (J, 3, 3)
+    tt = torch.from_numpy(np.stack([ts[b] for b in idx]).astype(np.float32))  # (J, 3)
+    st = torch.tensor([ss[b] for b in idx], dtype=torch.float32)  # (J,)
+    dep = torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32))
+    fx, fy, cx, cy = (float(Kc[0, 0]), float(Kc[1, 1]), float(Kc[0, 2]), float(Kc[1, 2]))
+    return _ShapeBatch(fn, dev, dt, q, mask, count, Rt, tt, st, dep, fx, fy, cx, cy, trunc, free_space_weight,
+                       free_space_tol)
+
+
+def _data_cost(b: _ShapeBatch, zz: torch.Tensor, rr: torch.Tensor) -> torch.Tensor:
+    """Each object's data cost (J,) at codes ``zz`` (J, L) and log-scales ``rr`` (J,): the truncated
+    observed-to-model term plus the free-space term (see :func:`fit_shape`)."""
+    X = _decode(b.fn, zz, b.dev, b.dt) * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
+    with torch.no_grad():  # the nearest decoded point of each observed one; the gradient flows through it alone
+        nearest = torch.cdist(b.q, X).argmin(dim=2)  # (J, n)
+    near = (b.q - torch.gather(X, 1, nearest[..., None].expand(-1, -1, 3))).norm(dim=2)  # (J, n)
+    cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
+    if b.free_space_weight > 0:
+        h, w = b.dep.shape
+        Xc = torch.einsum("jpk,jlk->jpl", X * b.st[:, None, None], b.Rt) + b.tt[:, None, :]  # (J, P, 3) camera frame
+        zc = Xc[..., 2].clamp_min(1e-4)
+        u = torch.round(b.fx * Xc[..., 0] / zc + b.cx).long()
+        v = torch.round(b.fy * Xc[..., 1] / zc + b.cy).long()
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        seen = b.dep[v.clamp(0, h - 1), u.clamp(0, w - 1)] * inside  # (J, P) observed depth, 0 = none
+        ahead = torch.relu(seen - zc - b.free_space_tol) * (seen > 0)  # metres in front of the observed surface
+        cost = cost + b.free_space_weight * (ahead / (b.st[:, None] * b.trunc)).clamp(max=1.0).pow(2).mean(dim=1)
+    return cost
+
+
+def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations: int, lr: float, reg: float,
+              fit_scale: bool, lim: float):
+    """``iterations`` Adam steps on the codes (from ``zt0`` (J, L)) and, with ``fit_scale``, the log-scales
+    (kept within ``+-lim``). Returns ``(codes (J, L), log-scales (J,), data cost before (J,), after (J,),
+    decoded points (J, P, 3) numpy)``."""
+    z = zt0.clone().requires_grad_(True)
+    rho = torch.zeros(len(zt0), requires_grad=bool(fit_scale))
+    opt = torch.optim.Adam([z, rho] if fit_scale else [z], lr=float(lr))
+    with torch.no_grad():
+        before = _data_cost(b, zt0, torch.zeros(len(zt0)))
+    with torch.enable_grad():
+        for _ in range(int(iterations)):
+            # the sum: each object's gradient is its own cost's (Adam scales each element by itself)
+            loss = (_data_cost(b, z, rho) + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
+            grads = torch.autograd.grad(loss, [z, rho] if fit_scale else [z])  # the decoder's own grads untouched
+            z.grad = grads[0]
+            if fit_scale:
+                rho.grad = grads[1]
+            opt.step()
+            if fit_scale:
+                with torch.no_grad():
+                    rho.clamp_(-lim, lim)
+    with torch.no_grad():
+        after = _data_cost(b, z, rho)
+        pts = _decode(b.fn, z, b.dev, b.dt).numpy()
+    return z, rho, before, after, pts
+
+
+def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 30, lr: float = 0.02,
+               reg: float = 0.1, trunc: float = 0.05, free_space_weight: float = 1.0, free_space_tol: float = 0.01,
+               fit_scale: bool = True, max_scale_change: float = 0.2, margin: float = 1.1, floor: float = 0.02,
+               max_points: int = 600, min_points: int = 30, unit_diagonal: bool = True) -> list[ShapeFitResult]:
+    """:func:`fit_shape` for several detections of one image at once: ``codes`` (B, L), ``poses`` B tuples
+    ``(R, t, s)``, ``exclude_masks`` None or B masks (each None or (H, W) bool). The fits are independent (Adam
+    works per element, and each object's cost depends on its own code and scale only); one batch shares the
+    decoder's calls, which is faster than one fit at a time (``python -m csnap_lib.bench --only refine``
+    measures both; see docs/experiments.md, "Shape fitted to the depth"). Returns B :class:`ShapeFitResult` s in
+    order. The gradient is taken through each observed point's
+    nearest decoded point alone, found without gradient: the same gradient as through the full distance
+    matrix's minimum, for about half the time. With ``unit_diagonal`` an accepted fit's points are scaled to unit
+    bounding-box diagonal (the canonical convention, as ``Predictor(unit_diagonal=True)`` does) and the factor
+    folded into its ``s``, so that the posed cloud stays the one fitted."""
+    fn = _decoder_fn(decoder)
+    z0, Rs, ts, ss = _check_shape_inputs(codes, poses, exclude_masks, iterations, lr, reg, trunc,
+                                         free_space_weight, max_scale_change)
+    d, Kc = _check_depth_k(depth, K, "fit_shape")
+    if len(z0) == 0:
+        return []
+    dev, dt = _decoder_device(decoder)
+    with torch.no_grad():
+        P0 = _decode(fn, torch.from_numpy(z0), dev, dt).numpy().astype(np.float64)  # (B, P, 3)
+    obs = []
+    for b in range(len(z0)):
+        valid = d > 0
+        if exclude_masks is not None and exclude_masks[b] is not None:
+            valid &= ~np.asarray(exclude_masks[b], dtype=bool)
+        obs.append(_shape_observation(P0[b], Rs[b], ts[b], ss[b], d, Kc, valid, float(margin), float(floor),
+                                      int(max_points)))
+    results = [ShapeFitResult(z0[b], P0[b].astype(np.float32), ss[b], float("nan"), float("nan"), len(obs[b]), False,
+                              obs[b]) for b in range(len(z0))]
+    idx = [b for b in range(len(z0)) if len(obs[b]) >= max(int(min_points), 1)]
+    if not idx or int(iterations) == 0:
+        return results
+
+    batch = _shape_batch(fn, dev, dt, obs, idx, Rs, ts, ss, d, Kc, trunc, free_space_weight, free_space_tol)
+    zt0 = torch.from_numpy(z0[idx])  # (J, L)
+    # the pull's unit: the code's mean square (at least 1e-3, so that a code near zero is not frozen by it)
+    norm = torch.from_numpy(np.maximum(np.mean(z0[idx].astype(np.float64) ** 2, axis=1), 1e-3).astype(np.float32))
+    lim = float(np.log1p(max_scale_change))
+    z, rho, before, after, pts = _adam_fit(batch, zt0, norm, iterations, lr, reg, fit_scale, lim)
+    for j, b in enumerate(idx):
+        bf, af = float(before[j]), float(after[j])
+        if af < bf:
+            pj, sj = pts[j].astype(np.float64), ss[b] * float(torch.exp(rho[j].detach()))
+            if unit_diagonal:
+                sj *= float(geometry.bbox_diagonal(pj))  # the factor goes into s: the posed cloud is unchanged
+                pj = geometry.to_unit_diagonal(pj)
+            results[b] = ShapeFitResult(z[j].detach().numpy().astype(np.float32), pj.astype(np.float32), sj, bf, af,
+                                        len(obs[b]), True, obs[b])
+        else:
+            results[b] = dataclasses.replace(results[b], cost_before=bf, cost_after=bf)
+    return results

@@ -1,0 +1,141 @@
+"""CenterSnap-R's yaw search: the ICP started from the object turned round its up axis as well (notebook ``10``).
+
+:func:`yaw_search` is step 7 of the package docstring (:mod:`csnap_lib.refine`), for the classes in
+:data:`YAW_SEARCH_CLASS_IDS` (camera, laptop, mug: no symmetry about the up axis). It scores the model turned
+in equal steps against the depth, refines the best turns with :func:`~csnap_lib.refine.icp.refine_pose` and
+keeps the result that explains the depth best.
+
+Paper vs. code: neither the paper nor the official code has this step; it is the course's addition (the
+course network learns the up axis of every class long before the yaw of the asymmetric ones).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import geometry
+from .depth import _check_depth_k, _observed_points
+from .icp import RefineResult, _cloud_normals, _huber, _pose_cost, refine_pose
+
+# the classes without a symmetry about the up axis: camera, laptop, mug
+YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
+                             if c not in geometry.SYMMETRIC_CLASS_IDS)
+
+
+@dataclass(frozen=True, eq=False)
+class _TurnScorer:
+    """What scoring a turned pose needs: the model, a fixed sample of the observed points around every turn,
+    the depth for the free-space term and the thresholds."""
+
+    P: np.ndarray  # (P, 3) canonical model cloud
+    Nm: np.ndarray  # (P, 3) its unoriented normals
+    s: float  # metric scale (m)
+    Qc: np.ndarray  # (n, 3) observed points (camera frame), a fixed sample
+    Nc: np.ndarray  # (n, 3) their normals
+    d: np.ndarray  # (H, W) depth (m)
+    K: np.ndarray  # (3, 3)
+    max_corr_dist: float
+    huber: float
+    free_space_weight: float
+
+
+def _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight) -> None:
+    if int(n_hypotheses) < 1 or int(candidates) < 0:
+        raise ValueError(f"yaw_search: n_hypotheses must be >= 1 and candidates >= 0, got {n_hypotheses}, "
+                         f"{candidates}")
+    if not (np.isfinite(margin) and margin > 0) or not (np.isfinite(free_space_weight) and free_space_weight >= 0):
+        raise ValueError(f"yaw_search: margin must be > 0 and free_space_weight >= 0, got {margin}, "
+                         f"{free_space_weight}")
+
+
+def _turn_scorer(P, base: RefineResult, s, d, Kc, exclude_mask, free_space_weight, kwargs) -> _TurnScorer | None:
+    """The :class:`_TurnScorer` of model ``P`` around the refined pose ``base``: the observed points in the box
+    widened to hold every turn (``kwargs`` are :func:`refine_pose`'s), or None with fewer than 20 of them."""
+    valid = d > 0
+    if exclude_mask is not None:
+        valid &= ~np.asarray(exclude_mask, dtype=bool)
+    max_corr_dist = float(kwargs.get("max_corr_dist", 0.02))
+    huber = float(kwargs.get("huber", 0.005))
+    observed = _observed_points(P, base.R, base.t, float(s), d, Kc, valid, float(kwargs.get("crop_margin", 1.2)),
+                                max_corr_dist, any_yaw=True)
+    if observed is None or len(observed[0]) < 20:
+        return None
+    Q, N = observed[:2]
+    stride = max(1, len(Q) // 800)
+    Nm, _ = _cloud_normals(P)
+    return _TurnScorer(P, Nm, float(s), Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
+
+
+def _turn_terms(sc: _TurnScorer, Rm, tm):
+    """The pose's per-observed-point residuals (n,) and its free-space term (:func:`_pose_cost`)."""
+    return _pose_cost(sc.P, sc.Nm, sc.s, Rm, tm, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.d, K=sc.K,
+                      free_space_weight=sc.free_space_weight, per_point=True)
+
+
+def _turn_score(each_free, informative: np.ndarray) -> float:
+    """A pose's score from its :func:`_turn_terms`: the mean residual of the ``informative`` observed points
+    plus the free-space term."""
+    each, free = each_free
+    return float(each[informative].mean()) + free
+
+
+def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 5,
+               margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
+               **kwargs) -> RefineResult:
+    """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 10).
+
+    ICP is local: it cannot turn round a camera, laptop or mug that the network placed facing the wrong way
+    (the course network learns the up axis of every class long before the yaw of the asymmetric ones). This
+    step, the course's addition to CenterSnap-R, first refines the pose as predicted, then scores the model
+    turned about its canonical y axis by ``360 / n_hypotheses`` degree steps against the depth around it
+    (:func:`_pose_cost` on a set of observed points that covers every turn, plus ``free_space_weight`` times
+    the share of model points that float in front of the observed surface), refines the ``candidates``
+    best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
+    one only when its score is below ``margin`` times the unturned one's. ``kwargs`` go to :func:`refine_pose`
+    (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
+    turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
+    The ``margin`` below 1 keeps the true pose of a mug, whose turns explain a small image almost equally well,
+    from being turned away. Takes the inputs of :func:`refine_pose` and returns the :class:`RefineResult` of
+    the chosen start. The defaults were chosen on the validation split (see
+    docs/experiments.md, "Yaw search" and "Rotation read up first; five yaw candidates").
+    """
+    _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight)
+    base = refine_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
+    if int(n_hypotheses) == 1 or int(candidates) == 0:
+        return base
+    P = np.asarray(points_canon, dtype=np.float64)
+    d, Kc = _check_depth_k(depth, K, "yaw_search")
+    scorer = _turn_scorer(P, base, s, d, Kc, exclude_mask, free_space_weight, kwargs)
+    if scorer is None:
+        return base
+
+    angles = 2.0 * np.pi * np.arange(int(n_hypotheses)) / int(n_hypotheses)
+    # the turns start from the predicted pose, not the refined one: the ICP may have shifted and tilted that to
+    # fit the wrong orientation
+    R_in = geometry.svd_plus(np.asarray(R, dtype=np.float64))
+    t_in = np.asarray(t, dtype=np.float64).reshape(3)
+    turned = [R_in @ geometry.rot_y(a) for a in angles]
+    coarse = [_turn_terms(scorer, Rm, t_in) for Rm in turned]
+    # only the observed points that some turn explains tell the turns apart (the table and the neighbours
+    # inside the widened box are unexplained by all of them and would only dilute the comparison)
+    truncated = float(_huber(np.array(scorer.max_corr_dist), scorer.huber))
+    informative = np.any(np.stack([each for each, _ in coarse]) < truncated, axis=0)
+    if informative.sum() < 20:
+        return base
+
+    order = np.argsort([_turn_score(c, informative) for c in coarse], kind="stable")
+    picks = [int(k) for k in order if k != 0][:int(candidates)]
+    best_score, best = _turn_score(_turn_terms(scorer, base.R, base.t), informative), base
+    unturned = best_score
+    for k in picks:
+        res = refine_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, **kwargs)
+        sc = _turn_score(_turn_terms(scorer, res.R, res.t), informative)
+        if sc < best_score:
+            best_score, best = sc, dataclasses.replace(res, rmse_before=base.rmse_before, accepted=True,
+                                                       yaw_turn_deg=float(np.degrees(angles[k])))
+    if best is not base and best_score < margin * unturned:
+        return best
+    return base
