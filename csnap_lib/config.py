@@ -12,6 +12,11 @@ Three presets exist:
 * ``paper``  -- the paper's 640x480 resolution, meant for a GPU.
 
 ``CSNAP_FAST=1`` (set by ``make test``) makes :func:`preset` with no argument return ``tiny``.
+
+Every split is ``"train"``, ``"val"`` or ``"test"`` (:data:`SPLITS`, :func:`check_split`). A config knows each
+split's number of scenes, their generator seed and the shape instances per category
+(:meth:`Config.scene_count`, :meth:`Config.scene_seed`, :meth:`Config.instances_per_category`).
+This module imports nothing from ``csnap_lib``, so every other module may import it.
 """
 
 from __future__ import annotations
@@ -23,6 +28,23 @@ import os
 from dataclasses import dataclass, field
 
 PRESET_NAMES = ("tiny", "course", "paper")
+SPLITS = ("train", "val", "test")
+MIN_PIXELS_REFERENCE_SIZE = (240, 320)
+"""``(height, width)`` at which the course states its pixel-count thresholds (the course resolution).
+
+``NetConfig.min_visible_pixels`` and the mug-handle threshold of ``dataset.render_spec`` are given at this size.
+At another image size they scale with the image area (``targets.min_pixels_at``).
+"""
+
+
+def check_split(split: str) -> str:
+    """Return ``split`` if it is one of :data:`SPLITS`, else raise a ``ValueError`` naming the three.
+
+    The one check of every module that takes a split name (the splits appear in notebooks 02 and 03).
+    """
+    if not isinstance(split, str) or split not in SPLITS:
+        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+    return split
 
 
 @dataclass(frozen=True)
@@ -42,6 +64,14 @@ class ShapeConfig:
     n_test: int = 20  # novel instances, only seen in test scenes
     n_points: int = 2048  # canonical surface sample per instance (auto-encoder ground truth)
 
+    def __post_init__(self):
+        # shapes.split_seeds gives each split at most 1000 instance seeds (the split's seed range)
+        for split in SPLITS:
+            n = getattr(self, f"n_{split}")
+            if not 0 <= n <= 1000:
+                raise ValueError(f"ShapeConfig.n_{split} must be an integer in [0, 1000] (instances per category; "
+                                 f"shapes.split_seeds has 1000 seeds per split), got {n!r}")
+
 
 @dataclass(frozen=True)
 class DataConfig:
@@ -56,6 +86,12 @@ class DataConfig:
     seed_train: int = 0
     seed_val: int = 1
     seed_test: int = 2
+
+    def __post_init__(self):
+        # scenes.sample_scene draws between min_objects and max_objects objects, at least one
+        if not 1 <= self.min_objects <= self.max_objects:
+            raise ValueError(f"DataConfig needs 1 <= min_objects <= max_objects (scenes.sample_scene), got "
+                             f"min_objects={self.min_objects!r}, max_objects={self.max_objects!r}")
 
 
 @dataclass(frozen=True)
@@ -97,7 +133,7 @@ class NetConfig:
     # this many 15-degree bins by extra channels of the parameter head (0: none): a regression of the 3x3 rotation
     # hedges between the ways a small object could face and lands between them (notebook 08); a classification
     # keeps the modes apart
-    lambda_facing: float = 5.0  # weight of the facing-angle cross-entropy (soft labels, see losses.facing_loss)
+    lambda_facing: float = 5.0  # weight of the facing-angle cross-entropy (soft labels, see facing.facing_loss)
     facing_label_sigma_bins: float = 1.0  # spread of the soft labels around the true angle, in bins
     peak_threshold: float = 0.3  # inference: heatmap peaks above this value
     lambda_heat: float = 100.0  # paper weights (Sec. III-D)
@@ -118,6 +154,17 @@ class NetConfig:
     depth_unit_m: float = 0.01  # loss unit of the auxiliary depth
     seed: int = 0
 
+    def __post_init__(self):
+        # models.centersnap.CenterSnap builds its heads at stride 8 and refuses another output_stride
+        if self.output_stride != 8:
+            raise ValueError(f"NetConfig.output_stride must be 8: the CenterSnap network's heads are built at "
+                             f"stride 8 (models.centersnap.CenterSnap refuses other values), "
+                             f"got {self.output_stride!r}")
+        # targets.heatmap_targets knows these two heatmap rules only
+        if self.heatmap_mode not in ("scale", "mask_cov"):
+            raise ValueError(f"NetConfig.heatmap_mode must be 'scale' or 'mask_cov' (the two rules of "
+                             f"targets.heatmap_targets), got {self.heatmap_mode!r}")
+
 
 @dataclass(frozen=True)
 class Config:
@@ -134,6 +181,27 @@ class Config:
     def image_size(self) -> tuple[int, int]:
         """``(height, width)`` of the rendered images."""
         return (self.render.height, self.render.width)
+
+    def scene_count(self, split: str) -> int:
+        """The number of scenes of ``split`` (``data.n_train``, ``n_val`` or ``n_test``; notebook 03).
+
+        The default size of a generated split (``dataset.ensure_split``, the generator CLI).
+        """
+        return getattr(self.data, f"n_{check_split(split)}")
+
+    def scene_seed(self, split: str) -> int:
+        """The generator seed of ``split``'s scenes (``data.seed_train``, ``seed_val`` or ``seed_test``; notebook 03).
+
+        Scene ``i`` of the split is drawn from ``(seed, i)`` alone, so the seed names the split's scenes.
+        """
+        return getattr(self.data, f"seed_{check_split(split)}")
+
+    def instances_per_category(self, split: str) -> int:
+        """Shape instances per category in ``split`` (``shapes.n_train``, ``n_val`` or ``n_test``; notebook 02).
+
+        The size of the split's shape bank and the pool its scenes draw from (``dataset.instance_seeds``).
+        """
+        return getattr(self.shapes, f"n_{check_split(split)}")
 
     def to_dict(self) -> dict:
         """A JSON-serialisable dictionary of every field."""

@@ -41,18 +41,21 @@ import io
 import json
 import multiprocessing as mp
 import os
+import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from csnap_lib import geometry, paths, scenes, shapes
-from csnap_lib.config import Config, preset
-from csnap_lib.utils import atomic_write
+from . import geometry, paths, scenes, shapes
+from .cli import non_negative_int, output_dir_problem, positive_int, run_cli
+from .config import MIN_PIXELS_REFERENCE_SIZE, PRESET_NAMES, SPLITS, Config, check_split, preset
+from .utils import atomic_write
 
 FORMAT_VERSION = 1
-SPLITS = ("train", "val", "test")
 N_DISTRACTORS = {"train": 6, "val": 3, "test": 3}
+MIN_HANDLE_PIXELS = 8  # a mug's handle is "visible" from this many pixels (at config.MIN_PIXELS_REFERENCE_SIZE)
 
 # key -> (dtype kind, ndim, trailing shape or None)
 SCHEMA = {
@@ -81,17 +84,19 @@ def instance_seeds(cfg: Config, split: str) -> tuple[dict, np.ndarray]:
 
     Test scenes use only test instances (novel shapes), as NOCS evaluates on unseen objects.
     """
-    if split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    n = {"train": cfg.shapes.n_train, "val": cfg.shapes.n_val, "test": cfg.shapes.n_test}[split]
+    n = cfg.instances_per_category(split)  # checks the split
     cats = {cid: shapes.split_seeds(split, n) for cid in shapes.CATEGORY_IDS}
     return cats, shapes.split_seeds(split, N_DISTRACTORS[split])
 
 
 # -------------------------------------------------------------------------------------------- render
 def render_spec(spec: "scenes.SceneSpec", renderer, rng: np.random.Generator) -> dict:
-    """Render a :class:`~csnap_lib.scenes.SceneSpec` and compute its per-object ground truth (notebook 03)."""
-    from csnap_lib import render
+    """Render a :class:`~csnap_lib.scenes.SceneSpec` and compute its per-object ground truth (notebook 03).
+
+    Returns the arrays of a scene file (module docstring). A mug's handle counts as visible from
+    :data:`MIN_HANDLE_PIXELS` pixels at ``config.MIN_PIXELS_REFERENCE_SIZE``, scaled with the image area (at least 3).
+    """
+    from . import render  # OpenGL: loaded only where a scene is rendered
 
     items, keys, owner, is_handle = [], [], [], []
     table = scenes.table_mesh(spec.table_color, spec.table_tiles, rng)
@@ -122,7 +127,8 @@ def render_spec(spec: "scenes.SceneSpec", renderer, rng: np.random.Generator) ->
     remap = np.full(len(spec.objects) + 1, 0, dtype=np.int16)
     remap[keep] = np.arange(1, len(keep) + 1, dtype=np.int16)
     instance_mask = np.where(label_owner >= 0, remap[label_owner], 0).astype(np.int16)
-    min_handle_px = max(3, int(round(8 * spec.width * spec.height / (320 * 240))))
+    ref_h, ref_w = MIN_PIXELS_REFERENCE_SIZE
+    min_handle_px = max(3, int(round(MIN_HANDLE_PIXELS * spec.width * spec.height / (ref_w * ref_h))))
     objs = [spec.objects[i] for i in keep]
     return {
         "rgb": out.rgb.astype(np.uint8),
@@ -221,7 +227,7 @@ _WORKER: dict = {}
 
 
 def instance_store_path(cfg: Config, split: str) -> Path:
-    """Where :func:`instance_store` keeps the instances of a split of preset ``cfg``."""
+    """Where :func:`instance_store` keeps the instances of a split of ``cfg``."""
     cats, distractors = instance_seeds(cfg, split)
     return shapes.instance_store_path(split, len(next(iter(cats.values()))), len(distractors))
 
@@ -240,18 +246,18 @@ def instance_store(cfg: Config, split: str, progress: bool = True) -> Path:
     return path
 
 
-def _worker_init(preset_name: str, split: str, seed: int, out: str, store: str | None = None,
+def _worker_init(cfg: Config, split: str, seed: int, out: str, store: str | None = None,
                  pool_worker: bool = False) -> None:
+    """Set up a generator process: ``cfg`` (a frozen ``Config``, pickled to pool workers), the split, a renderer."""
     if pool_worker:
         # One generator process per core: llvmpipe's own raster threads would only compete with the other
         # worker (rasterising in the calling thread costs less CPU time per scene; see docs/experiments.md,
         # "Scene generator speed").
         os.environ.setdefault("LP_NUM_THREADS", "0")
-    from csnap_lib import render
+    from . import render  # OpenGL: loaded after LP_NUM_THREADS is set
 
     if store is not None:
         shapes.load_instance_store(store)
-    cfg = preset(preset_name)
     _WORKER.update(cfg=cfg, split=split, seed=seed, out=Path(out),
                    renderer=render.get_renderer(cfg.render.width, cfg.render.height))
 
@@ -286,20 +292,20 @@ def parse_shard(shard: str | None) -> tuple[int, int]:
     return k, n
 
 
-def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int = 1,
+def generate(cfg: Config, split: str, n: int, seed: int, out, workers: int = 1,
              shard: str | None = None, progress: bool = True) -> dict:
-    """Generate scenes ``0..n-1`` (or one shard of them) into ``out``; returns the manifest (notebook 03).
+    """Generate scenes ``0..n-1`` (or one shard of them) of ``cfg`` into ``out``; returns the manifest (notebook 03).
 
+    ``cfg`` is a ``Config`` (a preset or a ``replace``-d copy); its manifest records ``cfg.name`` as the preset.
     Finished files are skipped, so an interrupted run resumes where it stopped. A folder whose manifest records
     other generation settings (:func:`split_parameters`) has its scenes deleted and regenerated; a folder of
     another split, or with an unreadable manifest, or with scenes of another image size but no manifest, raises
     a ``ValueError`` instead (its files are left alone).
     """
-    from tqdm.auto import tqdm
-
-    cfg = preset(preset_name)
-    if split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if not isinstance(cfg, Config):
+        hint = f"; for a preset name pass config.preset({cfg!r})" if isinstance(cfg, str) else ""
+        raise TypeError(f"cfg: expected a Config, got {type(cfg).__name__}{hint}")
+    check_split(split)
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     k, num = parse_shard(shard)
@@ -316,7 +322,7 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
     manifest = {
         "format_version": FORMAT_VERSION,
         "generator_version": shapes.GENERATOR_VERSION,
-        "preset": preset_name,
+        "preset": cfg.name,
         "split": split,
         "seed": int(seed),
         "n": int(n),
@@ -336,16 +342,16 @@ def generate(preset_name: str, split: str, n: int, seed: int, out, workers: int 
     todo = [i for i in range(n) if i % num == k - 1 and not scene_path(out, i).exists()]
     if todo:
         store = str(instance_store(cfg, split, progress=progress))
-        bar = tqdm(total=len(todo), desc=f"{preset_name}/{split}", unit="scene", disable=not progress)
+        bar = tqdm(total=len(todo), desc=f"{cfg.name}/{split}", unit="scene", disable=not progress)
         if workers <= 1:
-            _worker_init(preset_name, split, seed, str(out), store)
+            _worker_init(cfg, split, seed, str(out), store)
             for i in todo:
                 _worker_make(i)
                 bar.update()
         else:
             ctx = _pool_context()
             with ctx.Pool(workers, initializer=_worker_init,
-                          initargs=(preset_name, split, seed, str(out), store, True)) as pool:
+                          initargs=(cfg, split, seed, str(out), store, True)) as pool:
                 for _ in pool.imap_unordered(_worker_make, todo, chunksize=4):
                     bar.update()
         bar.close()
@@ -426,23 +432,16 @@ def _stale_parameters(out: Path, params: dict) -> str | None:
     return ", ".join(diff) or None
 
 
-def split_seed(cfg: Config, split: str) -> int:
-    """The default generator seed of a split (from the preset)."""
-    return {"train": cfg.data.seed_train, "val": cfg.data.seed_val, "test": cfg.data.seed_test}[split]
-
-
-def split_size(cfg: Config, split: str) -> int:
-    """The default number of scenes of a split (from the preset)."""
-    return {"train": cfg.data.n_train, "val": cfg.data.n_val, "test": cfg.data.n_test}[split]
-
-
 def ensure_split(cfg: Config, split: str, workers: int | None = None, progress: bool = True) -> Path:
-    """Generate the preset's split under ``paths.split_dir`` if it is missing or incomplete; return the folder."""
+    """Generate the split of ``cfg`` under ``paths.split_dir`` if it is missing or incomplete; return the folder.
+
+    Its ``cfg.scene_count(split)`` scenes from ``cfg.scene_seed(split)`` (used from notebook 05 on).
+    """
     out = paths.split_dir(cfg.name, split)
-    n = split_size(cfg, split)
+    n = cfg.scene_count(split)
     if workers is None:
         workers = 1 if n < 64 else min(2, os.cpu_count() or 1)
-    generate(cfg.name, split, n, split_seed(cfg, split), out, workers=workers, progress=progress)
+    generate(cfg, split, n, cfg.scene_seed(split), out, workers=workers, progress=progress)
     return out
 
 
@@ -489,12 +488,11 @@ def _shard_arg(text: str) -> str:
 
 
 def main(argv=None, prog: str = "python -m csnap_lib.dataset") -> None:
-    from .cli import non_negative_int, output_dir_problem, positive_int
-
+    """``python -m csnap_lib.dataset generate --preset P --split S ...``: generate (or resume) a split."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="generate (or resume) a split")
-    g.add_argument("--preset", choices=["tiny", "course", "paper"], required=True)
+    g.add_argument("--preset", choices=PRESET_NAMES, required=True)
     g.add_argument("--split", choices=SPLITS, required=True)
     g.add_argument("--n", type=non_negative_int, help="number of scenes (default: the preset's split size)")
     g.add_argument("--seed", type=non_negative_int, help="generator seed (default: the preset's seed of the split)")
@@ -505,16 +503,12 @@ def main(argv=None, prog: str = "python -m csnap_lib.dataset") -> None:
     if args.out is not None and output_dir_problem(args.out):
         g.error(f"argument --out: {output_dir_problem(args.out)}")
     cfg = preset(args.preset)
-    n = split_size(cfg, args.split) if args.n is None else args.n
-    seed = split_seed(cfg, args.split) if args.seed is None else args.seed
+    n = cfg.scene_count(args.split) if args.n is None else args.n
+    seed = cfg.scene_seed(args.split) if args.seed is None else args.seed
     out = args.out or paths.split_dir(args.preset, args.split)
-    manifest = generate(args.preset, args.split, n, seed, out, workers=args.workers, shard=args.shard)
+    manifest = generate(cfg, args.split, n, seed, out, workers=args.workers, shard=args.shard)
     print(f"{out}: {manifest['count']} scenes ({args.preset}/{args.split}, seed {seed}, shard {manifest['shard']})")
 
 
 if __name__ == "__main__":
-    import sys
-
-    from .cli import run_cli
-
     sys.exit(run_cli(main))

@@ -10,6 +10,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import platformdirs
+
+from .config import check_split
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -25,8 +29,6 @@ def data_root() -> Path:
         return Path(env).expanduser().resolve()
     if in_checkout():
         return REPO_ROOT / "data_small"
-    import platformdirs
-
     return platformdirs.user_data_path("csnap", appauthor=False)
 
 
@@ -36,10 +38,8 @@ def sample_dir() -> Path:
 
 
 def split_dir(preset_name: str, split: str) -> Path:
-    """Folder of a generated split, e.g. ``data_small/course/train``."""
-    if split not in ("train", "val", "test"):
-        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
-    return data_root() / preset_name / split
+    """Folder of a generated split, e.g. ``data_small/course/train`` (``split`` checked by ``config.check_split``)."""
+    return data_root() / preset_name / check_split(split)
 
 
 def weights_dir() -> Path:

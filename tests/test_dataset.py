@@ -19,17 +19,17 @@ def _md5(path):
 @pytest.fixture(scope="module")
 def tiny_split(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny") / "train"
-    dataset.generate("tiny", "train", 6, 0, out, workers=1, progress=False)
+    dataset.generate(CFG, "train", 6, 0, out, workers=1, progress=False)
     return out
 
 
 def test_same_seed_same_bytes_other_seed_differs(tiny_split, tmp_path):
     again = tmp_path / "again"
-    dataset.generate("tiny", "train", 3, 0, again, workers=1, progress=False)
+    dataset.generate(CFG, "train", 3, 0, again, workers=1, progress=False)
     for i in range(3):
         assert _md5(dataset.scene_path(again, i)) == _md5(dataset.scene_path(tiny_split, i))
     other = tmp_path / "other"
-    dataset.generate("tiny", "train", 1, 1, other, workers=1, progress=False)
+    dataset.generate(CFG, "train", 1, 1, other, workers=1, progress=False)
     assert _md5(dataset.scene_path(other, 0)) != _md5(dataset.scene_path(tiny_split, 0))
 
 
@@ -52,7 +52,7 @@ def test_scenes_from_the_instance_store_equal_scenes_built_from_scratch(tiny_spl
 
 def test_worker_processes_write_the_same_bytes(tiny_split, tmp_path):
     out = tmp_path / "pool"
-    dataset.generate("tiny", "train", 4, 0, out, workers=2, progress=False)  # forked worker processes
+    dataset.generate(CFG, "train", 4, 0, out, workers=2, progress=False)  # forked worker processes
     for i in range(4):
         assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(tiny_split, i))
 
@@ -68,7 +68,7 @@ def test_manifest(tiny_split):
 
 def test_a_folder_of_other_parameters_is_regenerated_a_matching_one_resumed(tmp_path, capsys):
     out = tmp_path / "stale"
-    dataset.generate("tiny", "train", 2, 0, out, progress=False)
+    dataset.generate(CFG, "train", 2, 0, out, progress=False)
     manifest = out / "manifest.json"
     m = json.loads(manifest.read_text())
 
@@ -78,7 +78,7 @@ def test_a_folder_of_other_parameters_is_regenerated_a_matching_one_resumed(tmp_
     def rerun(written, seed=0):
         before = mtimes()
         manifest.write_text(json.dumps(written))
-        dataset.generate("tiny", "train", 2, seed, out, progress=False)
+        dataset.generate(CFG, "train", 2, seed, out, progress=False)
         return [a != b for a, b in zip(before, mtimes())], capsys.readouterr().out
 
     # a manifest written before split_parameters existed, with the same parameters: resumed, nothing rewritten
@@ -93,42 +93,65 @@ def test_a_folder_of_other_parameters_is_regenerated_a_matching_one_resumed(tmp_
     assert rerun(m, seed=5)[0] == [True, True]
     assert json.loads(manifest.read_text())["split_parameters"] == dataset.split_parameters(CFG, "train", 5)
     fresh = tmp_path / "fresh"
-    dataset.generate("tiny", "train", 2, 5, fresh, progress=False)
+    dataset.generate(CFG, "train", 2, 5, fresh, progress=False)
     for i in range(2):  # regenerated = what a fresh run writes
         assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(fresh, i))
 
 
 def test_a_folder_that_is_not_the_splits_raises_and_keeps_its_files(tmp_path):
     out = tmp_path / "other"
-    dataset.generate("tiny", "train", 1, 0, out, progress=False)
+    dataset.generate(CFG, "train", 1, 0, out, progress=False)
     manifest = out / "manifest.json"
     m = json.loads(manifest.read_text())
     scene = dataset.scene_path(out, 0)
     before = _md5(scene)
     with pytest.raises(ValueError, match="holds the 'train' split, not 'val'"):
-        dataset.generate("tiny", "val", 1, 0, out, progress=False)
+        dataset.generate(CFG, "val", 1, 0, out, progress=False)
     for bad in ("{not json", "[1, 2]", json.dumps({**m, "split_parameters": 3})):
         manifest.write_text(bad)
         with pytest.raises(ValueError, match="cannot be read"):
-            dataset.generate("tiny", "train", 1, 0, out, progress=False)
+            dataset.generate(CFG, "train", 1, 0, out, progress=False)
     manifest.unlink()  # scenes without a manifest (an interrupted run of an older version): resumed at their size
-    dataset.generate("tiny", "train", 1, 0, out, progress=False)
+    dataset.generate(CFG, "train", 1, 0, out, progress=False)
     with pytest.raises(ValueError, match="holds scenes of size 160x120 and no manifest"):
         manifest.unlink()
-        dataset.generate("course", "train", 1, 0, out, progress=False)
+        dataset.generate(preset("course"), "train", 1, 0, out, progress=False)
     assert scene.exists() and _md5(scene) == before
+
+
+def test_generate_honours_the_config_it_is_given(tiny_split, tmp_path):
+    single = CFG.replace(data={"min_objects": 1, "max_objects": 1, "p_distractor": 0.0})
+    out = tmp_path / "single"
+    m = dataset.generate(single, "train", 2, 0, out, progress=False)
+    assert m["preset"] == "tiny" and m["split_parameters"] == dataset.split_parameters(single, "train", 0)
+    assert m["split_parameters"]["max_objects"] == 1 and m["parameters"]["data"]["p_distractor"] == 0.0
+    for i in range(2):
+        assert len(dataset.load_scene(dataset.scene_path(out, i))["class_ids"]) == 1  # one object, no distractor
+    assert _md5(dataset.scene_path(out, 0)) != _md5(dataset.scene_path(tiny_split, 0))
+    with pytest.raises(TypeError, match=r"expected a Config, got str; for a preset name pass config.preset\('tiny'\)"):
+        dataset.generate("tiny", "train", 1, 0, tmp_path / "by_name", progress=False)
+    with pytest.raises(ValueError, match="split must be 'train', 'val' or 'test', got 'dev'"):
+        dataset.generate(CFG, "dev", 1, 0, tmp_path / "dev", progress=False)
+
+
+def test_ensure_split_generates_the_configs_scene_count_from_its_seed(tmp_data_root, monkeypatch):
+    calls = []
+    monkeypatch.setattr(dataset, "generate", lambda cfg, split, n, seed, out, **kw: calls.append((cfg, split, n, seed)))
+    small = CFG.replace(data={"n_val": 5, "seed_val": 7})
+    assert dataset.ensure_split(small, "val", progress=False) == tmp_data_root.resolve() / "tiny" / "val"
+    assert calls == [(small, "val", 5, 7)]  # the copy itself, not the preset of its name
 
 
 def test_resume_skips_finished_and_shards_union(tiny_split, tmp_path):
     out = tmp_path / "sharded"
-    dataset.generate("tiny", "train", 6, 0, out, shard="1/2", progress=False)
+    dataset.generate(CFG, "train", 6, 0, out, shard="1/2", progress=False)
     assert sorted(p.name for p in out.glob("scene_*.npz")) == ["scene_00000.npz", "scene_00002.npz", "scene_00004.npz"]
-    dataset.generate("tiny", "train", 6, 0, out, shard="2/2", progress=False)
+    dataset.generate(CFG, "train", 6, 0, out, shard="2/2", progress=False)
     for i in range(6):
         assert _md5(dataset.scene_path(out, i)) == _md5(dataset.scene_path(tiny_split, i))
     # a finished file is not rewritten on rerun
     before = dataset.scene_path(out, 0).stat().st_mtime_ns
-    dataset.generate("tiny", "train", 6, 0, out, progress=False)
+    dataset.generate(CFG, "train", 6, 0, out, progress=False)
     assert dataset.scene_path(out, 0).stat().st_mtime_ns == before
     with pytest.raises(ValueError, match="K/N"):
         dataset.parse_shard("3/2")
