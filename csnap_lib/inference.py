@@ -9,9 +9,10 @@ location." The primitives here do exactly that on the stride-8 maps of ``models.
 * :func:`read_vectors` -- the 141-D vector (or any map's channels) at each peak cell;
 * :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`, or
   :func:`up_first_torch`), translation, scale;
-* :func:`peak_classes` -- the category from the semantic head at each peak;
-* :func:`facing_from_logits` -- the facing angle of a camera, laptop or mug from its facing bins;
-* :func:`combine_facing` -- that angle and the regressed rotation's own, combined.
+* :func:`peak_classes` -- the category from the semantic head at each peak.
+
+:class:`Predictor` puts them together (with the course's facing bins of ``facing``). Matching detections to
+the ground truth is evaluation: ``evaluate.match_detections``.
 
 Paper vs. code: the official inference (``inference/inference_real.py``) runs skimage ``peak_local_max`` on a
 full-resolution heatmap (a 21x21 window, threshold 0.5, peaks sorted by distance to the image corner) and uses
@@ -31,34 +32,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from csnap_lib.targets import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
+from . import geometry, weights
+from .config import preset
+from .facing import FACING_MODES, angles_from_logits, turn_rotations
+from .layout import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
+from .models.centersnap import autocast_context, default_device, inference_model
 
 TRANSLATION_MODES = ("peak", "regressed")
-FACING_MODES = ("combined", "classified", "regressed")
 ROTATION_MODES = ("up_first", "svd")
-
-
-def combine_facing(bins_deg, confidence, regressed_deg, min_confidence: float = 0.5,
-                   agree_deg: float = 45.0) -> tuple[np.ndarray, np.ndarray]:
-    """One facing angle from the facing bins and from the regressed rotation (degrees, ``(K,)`` each) (notebook 08).
-
-    Where the two agree within ``agree_deg`` their circular mean (two estimates with partly independent errors);
-    otherwise the bins' angle where they are confident (``confidence >= min_confidence``), else nothing to change.
-    Returns ``(angles (K,) in (-180, 180], use (K,) bool)``; ``angles`` is NaN where ``use`` is False. NaN
-    inputs count as unknown (a NaN regressed angle leaves the bins' rule).
-    """
-    a_bin = np.asarray(bins_deg, dtype=np.float64).reshape(-1)
-    conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
-    a_reg = np.asarray(regressed_deg, dtype=np.float64).reshape(-1)
-    if not (len(a_bin) == len(conf) == len(a_reg)):
-        raise ValueError(f"combine_facing: lengths differ ({len(a_bin)}, {len(conf)}, {len(a_reg)})")
-    diff = (a_reg - a_bin + 180.0) % 360.0 - 180.0
-    agree = np.isfinite(diff) & (np.abs(diff) <= float(agree_deg))
-    confident = np.isfinite(a_bin) & (conf >= float(min_confidence))
-    out = np.where(agree, a_bin + 0.5 * np.nan_to_num(diff), np.where(confident, a_bin, np.nan))
-    out = (out + 180.0) % 360.0 - 180.0
-    out = np.where(out <= -180.0, out + 360.0, out)  # in (-180, 180], as geometry.facing_angle_deg
-    return out, agree | confident
 
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
@@ -261,36 +242,6 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
     return (idx + start).numpy().astype(np.int64), score.numpy().astype(np.float32)
 
 
-def facing_from_logits(logits) -> tuple[np.ndarray, np.ndarray]:
-    """Facing angle (degrees) and its confidence from facing-bin logits ``(K, bins)`` (notebook 08).
-
-    The most likely bin, refined within it by a parabola through the log-probabilities of that bin and its
-    two neighbours (exact for the Gaussian soft labels of ``losses.facing_soft_labels``, whose logarithm is a
-    parabola). Returns ``(angles (K,) in (-180, 180], confidence (K,))``, the confidence being the probability
-    of the three bins.
-    """
-    from csnap_lib.losses import facing_bin_centres
-
-    x = logits.detach().cpu().double().numpy() if isinstance(logits, torch.Tensor) else np.asarray(logits, np.float64)
-    if x.ndim != 2 or x.shape[1] < 3:
-        raise ValueError(f"facing_from_logits: expected (K, bins) with bins >= 3, got {tuple(x.shape)}")
-    if x.shape[0] == 0:
-        return np.zeros(0), np.zeros(0)
-    K, bins = x.shape
-    x = x - x.max(axis=1, keepdims=True)
-    logp = x - np.log(np.exp(x).sum(axis=1, keepdims=True))  # log-softmax (K, bins)
-    k = logp.argmax(axis=1)  # (K,)
-    rows = np.arange(K)
-    lm, l0, lp = logp[rows, (k - 1) % bins], logp[rows, k], logp[rows, (k + 1) % bins]
-    curv = lm - 2 * l0 + lp  # <= 0 at a maximum
-    offset = np.where(curv < -1e-9, 0.5 * (lm - lp) / np.minimum(curv, -1e-9), 0.0)
-    centres = facing_bin_centres(bins).numpy().astype(np.float64)
-    ang = centres[k] + np.clip(offset, -1.0, 1.0) * (360.0 / bins)
-    ang = np.remainder(ang + 180.0, 360.0) - 180.0
-    ang = np.where(ang <= -180.0, ang + 360.0, ang)
-    return ang, np.exp(lm) + np.exp(l0) + np.exp(lp)
-
-
 # ---- full prediction ---------------------------------------------------------------------------------
 # ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score, rotation
 # (read up first, or SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
@@ -328,8 +279,7 @@ class Detection:
 
     @property
     def sRT(self) -> np.ndarray:
-        from csnap_lib import geometry
-
+        """The 4x4 ``[[s R, t], [0, 1]]`` of the NOCS evaluation."""
         return geometry.sim3(self.R, self.t, max(float(self.s), 1e-6))
 
     @property
@@ -467,17 +417,15 @@ class Predictor:
     and 08; see docs/experiments.md, "Rotation read up first"). Bottles, bowls and cans are unchanged (their
     rotation target has no turn about the up axis).
 
-    ``facing``: for a camera, laptop or mug (when the network has facing bins), the rotation may be turned
-    about its own up axis (``geometry.with_facing_angle``) to a facing angle from the facing bins
-    (:func:`facing_from_logits`). ``"classified"``: to the bins' angle when they are confident, i.e. the most
-    likely bin and its two neighbours hold at least ``facing_min_confidence`` (in [0, 1]; default 0.5, chosen
-    on the validation split) of the probability. ``"combined"`` (default): where the bins' angle and the
-    regressed rotation's own facing angle agree within 45 degrees, to their circular mean (two estimates with
-    partly independent errors), otherwise as ``"classified"`` (:func:`combine_facing`). ``"regressed"``: the rotation read from the 9 rotation
-    channels stays as it is (the paper, with ``rotation="svd"``). Notebook 08 introduces the three; see
-    docs/experiments.md, "Facing bins" and "Facing angles combined". Each such detection's ``extras`` hold
-    ``facing_deg`` (degrees) and ``facing_confidence`` of the bins, ``facing_used`` (turned or not) and
-    ``R_regressed`` (3, 3).
+    ``facing``: for a camera, laptop or mug (when the network has facing bins). ``"combined"`` (default): the
+    rotation is turned about its own up axis to a facing angle from the bins (``facing.turn_rotations``): where
+    the bins' angle and the regressed rotation's own agree within 45 degrees, their circular mean; otherwise
+    the bins' angle when the most likely bin and its two neighbours hold at least ``facing_min_confidence``
+    (in [0, 1]; default 0.5, chosen on the validation split) of the probability. ``"regressed"``: the rotation
+    read from the 9 rotation channels stays as it is (the paper, with ``rotation="svd"``). Notebooks 06 and 08
+    introduce both; see docs/experiments.md, "Facing bins" and "Facing angles combined". Each such
+    detection's ``extras`` hold ``facing_deg`` (degrees) and ``facing_confidence`` of the bins,
+    ``facing_used`` (turned or not) and ``R_regressed`` (3, 3).
 
     ``unit_diagonal`` (default True): each decoded cloud (P, 3) is scaled to unit bounding-box diagonal
     (:func:`geometry.to_unit_diagonal`), the convention of the canonical frame and of the predicted scale ``s``
@@ -489,8 +437,6 @@ class Predictor:
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
                  translation: str = "peak", facing: str = "combined", facing_min_confidence: float = 0.5,
                  rotation: str = "up_first", unit_diagonal: bool = True):
-        from csnap_lib.models.centersnap import default_device, inference_model
-
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
         if facing not in FACING_MODES:
@@ -518,9 +464,6 @@ class Predictor:
         (``CSNAP_WEIGHTS=trained`` asks for yours first). A ``FileNotFoundError`` says what to run when
         neither exists; nothing trains here.
         """
-        from csnap_lib import weights
-        from csnap_lib.config import preset
-
         cfg = preset() if cfg is None else cfg
         message = weights.missing_message(cfg)
         if message:
@@ -541,8 +484,6 @@ class Predictor:
     @torch.no_grad()
     def maps(self, rgb: np.ndarray, depth: np.ndarray) -> dict:
         """The network's output maps for one validated image at the training resolution."""
-        from csnap_lib.models.centersnap import autocast_context
-
         x, d = self.network_input(rgb, depth)
         with autocast_context(self.device):
             return self.model(x, d)
@@ -556,8 +497,6 @@ class Predictor:
         sx, sy = w / W, h / H
         if (H, W) != (h, w):
             rgb, depth = _resize(rgb, h, w, nearest=False), _resize(depth, h, w, nearest=True)
-        from csnap_lib import geometry
-
         K_net = geometry.scale_intrinsics_xy(K, sx, sy)
         K_train = geometry.intrinsics(w, h)
         if abs(K_net[0, 0] / K_train[0, 0] - 1) > 0.05 or abs(K_net[1, 1] / K_train[1, 1] - 1) > 0.05:
@@ -578,8 +517,6 @@ class Predictor:
         ``K``: the intrinsics at the network's resolution (default: the training camera's), used by the
         ``"peak"`` translation.
         """
-        from csnap_lib import geometry
-
         peaks = extract_peaks(out["heatmap"][0, 0], threshold=self.threshold, max_peaks=self.cfg.net.max_peaks)
         if not peaks:
             return []
@@ -594,19 +531,12 @@ class Predictor:
             rays = np.concatenate([uv, np.ones((len(peaks), 1))], axis=1) @ np.linalg.inv(K).T  # (K, 3), z = 1
             t = (rays * t[:, 2:3]).astype(t.dtype)  # the regressed depth along the peak's viewing ray
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
-        face, face_p = (facing_from_logits(read_vectors(out["facing"][0], peaks)) if "facing" in out
+        face, face_p = (angles_from_logits(read_vectors(out["facing"][0], peaks)) if "facing" in out
                         else (None, None))
         R_regressed = R.copy()
         turned = np.zeros(len(peaks), dtype=bool)  # the confident cameras, laptops and mugs (class docstring)
-        if face is not None and self.facing != "regressed":
-            ids = np.flatnonzero(np.isin(cls, geometry.FACING_CLASS_IDS))
-            own = np.full(len(peaks), np.nan)  # the regressed rotation's facing angle; NaN: seen along its up axis
-            own[ids] = geometry.facing_angles_deg(R[ids], t[ids], undefined="nan")
-            regressed = own if self.facing == "combined" else np.full(len(peaks), np.nan)  # NaN: bins alone
-            target, use = combine_facing(face, face_p, regressed, self.facing_min_confidence)
-            turned[ids] = use[ids] & np.isfinite(own[ids])
-            idx = np.flatnonzero(turned)
-            R[idx] = geometry.with_facing_angle(R[idx], t[idx], target[idx])
+        if face is not None and self.facing == "combined":
+            R, turned = turn_rotations(R, t, cls, face, face_p, self.facing_min_confidence)
         pts = self.autoencoder.decode(torch.from_numpy(code).float().to(self.device)).float().cpu().numpy()  # (K, P, 3)
         decoded_diag = geometry.bbox_diagonal(pts) if len(pts) else np.zeros(0)
         if self.unit_diagonal and len(pts):
@@ -644,8 +574,6 @@ def predict(rgb, depth, K, predictor: "Predictor | None" = None, threshold: floa
     ``predictor`` the cached weights of ``preset()`` are used (train them with ``make weights``).
     """
     if predictor is None:
-        from csnap_lib.config import preset
-
         name = preset().name
         if name not in _PREDICTORS:
             _PREDICTORS[name] = Predictor.from_cache(preset())
@@ -657,114 +585,3 @@ def predict(rgb, depth, K, predictor: "Predictor | None" = None, threshold: floa
         finally:
             predictor.threshold = old
     return predictor(rgb, depth, K)
-
-
-def match_detections(dets: list, scene: dict, max_dist_m: float = 0.1) -> list:
-    """Greedy matching of detections to a scene's category objects by 3D centre distance and class.
-
-    Returns ``[(det_index, gt_index, distance_m), ...]``; detections are taken in score order and each
-    ground-truth object is used once.
-    """
-    gt = [i for i, c in enumerate(scene["class_ids"]) if c > 0]
-    used, pairs = set(), []
-    for k, d in enumerate(dets):
-        best, best_d = None, max_dist_m
-        for i in gt:
-            if i in used or int(scene["class_ids"][i]) != d.class_id:
-                continue
-            dist = float(np.linalg.norm(d.t - scene["T_cam_obj"][i][:3, 3]))
-            if dist < best_d:
-                best, best_d = i, dist
-        if best is not None:
-            used.add(best)
-            pairs.append((k, best, best_d))
-    return pairs
-
-
-FAILURE_CAUSES = ("false peak on a distractor", "false peak elsewhere", "class confusion", "occluded or small",
-                  "no peak", "facing the wrong way")
-
-
-def failure_causes(dets: list, scene: dict, min_visible_pixels: int = 0, max_dist_m: float = 0.1) -> list:
-    """Why each error of one image happened: ``[(cause, detail, det_index, gt_index), ...]`` (notebook 08).
-
-    ``cause`` is one of :data:`FAILURE_CAUSES`. An unmatched detection (:func:`match_detections`) is a false
-    peak, "on a distractor" when a distractor's pixel lies under it (``det_index`` set, ``gt_index`` the
-    object under it or -1). A missed category object with at least ``min_visible_pixels`` visible pixels is a
-    "class confusion" when an unmatched detection of another class lies within ``max_dist_m``, "occluded or
-    small" when fewer than three times ``min_visible_pixels`` (at least 100) of its pixels are visible, else
-    "no peak". A matched camera, laptop or mug (not symmetric) turned more than 90 degrees about its up axis
-    is "facing the wrong way". ``detail`` is a short text for a figure title.
-    """
-    from csnap_lib import geometry
-
-    pairs = match_detections(dets, scene, max_dist_m)
-    matched_det, matched_gt = {k for k, _, _ in pairs}, {i for _, i, _ in pairs}
-    names, h, w = geometry.CLASS_NAMES, *np.asarray(scene["depth"]).shape
-    out = []
-    for k, d in enumerate(dets):
-        if k in matched_det:
-            continue
-        u, v = np.clip(np.round(d.pixel).astype(int), 0, [w - 1, h - 1])
-        owner = int(scene["instance_mask"][v, u]) - 1
-        on_distractor = owner >= 0 and int(scene["class_ids"][owner]) == 0
-        out.append(("false peak on a distractor" if on_distractor else "false peak elsewhere",
-                    f"a {d.class_name} on " + ("a distractor" if on_distractor else "the table" if owner < 0
-                                               else f"a {names[int(scene['class_ids'][owner])]}"), k, owner))
-    small = max(3 * int(min_visible_pixels), 100)
-    for i, c in enumerate(scene["class_ids"]):
-        if c <= 0 or i in matched_gt or scene["visible_pixels"][i] < min_visible_pixels:
-            continue
-        t = scene["T_cam_obj"][i][:3, 3]
-        near = [k for k, d in enumerate(dets) if k not in matched_det and np.linalg.norm(d.t - t) < max_dist_m]
-        if near:
-            out.append(("class confusion", f"a {names[int(c)]} named {dets[near[0]].class_name}", near[0], i))
-        elif scene["visible_pixels"][i] < small:
-            out.append(("occluded or small", f"a {names[int(c)]}, {int(scene['visible_pixels'][i])} px visible", -1, i))
-        else:
-            out.append(("no peak", f"a {names[int(c)]} missed", -1, i))
-    for k, i, _ in pairs:
-        c = int(scene["class_ids"][i])
-        if c in geometry.FACING_CLASS_IDS and not geometry.is_symmetric(c, bool(scene["handle_visible"][i])):
-            _, yaw = geometry.up_and_yaw_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3])
-            if abs(yaw) > 90:
-                out.append(("facing the wrong way", f"a {names[c]} turned {abs(yaw):.0f} deg", k, i))
-    return out
-
-
-def quick_evaluation(predictor: "Predictor", scenes, min_visible_pixels: int | None = None, progress=True) -> dict:
-    """Detection recall/precision and mean rotation/translation errors of matched detections (notebook 07).
-
-    A ground-truth object counts when it is a category object with at least ``min_visible_pixels`` visible
-    pixels (default ``cfg.net.min_visible_pixels`` scaled to the image size). Rotation errors follow the NOCS
-    symmetry rule (bottle, bowl, can; mugs with an invisible handle).
-    """
-    from tqdm.auto import tqdm
-
-    from csnap_lib import geometry
-    from csnap_lib.targets import min_pixels_at
-
-    n_gt = n_det = n_match = 0
-    rot, trans, scale = [], [], []
-    for scene in tqdm(scenes, desc="quick evaluation", disable=not progress, leave=False):
-        h, w = scene["depth"].shape
-        mv = min_pixels_at(predictor.cfg.net.min_visible_pixels if min_visible_pixels is None else min_visible_pixels, h, w)
-        dets = predictor(scene["rgb"], scene["depth"], scene["K"])
-        counted = [(i, c) for i, c in enumerate(scene["class_ids"]) if c > 0 and scene["visible_pixels"][i] >= mv]
-        n_gt += len(counted)
-        n_det += len(dets)
-        for k, i, dist in match_detections(dets, scene):
-            if scene["visible_pixels"][i] < mv:
-                continue
-            n_match += 1
-            sym = geometry.is_symmetric(int(scene["class_ids"][i]), bool(scene["handle_visible"][i]))
-            rot.append(geometry.rotation_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3], symmetric=sym))
-            trans.append(100 * dist)
-            scale.append(100 * abs(dets[k].s / scene["scales"][i] - 1))
-    return {"scenes": len(scenes), "objects": n_gt, "detections": n_det, "matched": n_match,
-            "recall": n_match / max(n_gt, 1), "precision": n_match / max(n_det, 1),
-            "rot_err_deg_mean": float(np.mean(rot)) if rot else float("nan"),
-            "rot_err_deg_median": float(np.median(rot)) if rot else float("nan"),
-            "trans_err_cm_mean": float(np.mean(trans)) if trans else float("nan"),
-            "scale_err_pct_mean": float(np.mean(scale)) if scale else float("nan")}
-

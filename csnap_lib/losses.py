@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import torch
 
+from .config import net_config
+from .facing import facing_loss
+from .layout import PARAM_DIM, PARAM_GROUPS
+
 # ---- point clouds ---------------------------------------------------------------------------------
 
 
@@ -102,7 +106,8 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
 # Paper Sec. III-D: L = lambda_inst L_inst + lambda_O3d L_O3d + lambda_D L_D with weights 100, 1, 1; the course
 # adds lambda_sem L_sem (weight 10) for the semantic head that names each detection's class (at weight 1 its
 # cross-entropy, ~0.2 late in training, was the smallest term by far and the classes were learnt last), and
-# lambda_facing L_facing (weight 5): the cross-entropy of the facing-angle bins of cameras, laptops and mugs.
+# lambda_facing L_facing (weight 5): the cross-entropy of the facing-angle bins of cameras, laptops and mugs
+# (``facing.facing_loss``).
 #
 # Units of the 141 channels. Translation in metres (errors of centimetres) and rotation entries in [-1, 1]
 # live on scales far from the shape codes, so a plain loss over the 141 numbers would weigh them by accident.
@@ -123,10 +128,7 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor, reduction: str = "mean") 
 O3D_GROUPS = ("latent", "rotation", "translation", "scale")
 
 
-def _net_cfg(cfg):
-    from csnap_lib.config import net_config
-
-    return net_config(cfg)
+_net_cfg = net_config  # a Config, a NetConfig or None -> NetConfig
 
 
 def _check_map(x, name: str, channels: int | None = None) -> None:
@@ -209,8 +211,6 @@ def o3d_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, cfg=N
     Returns ``(loss, {group: loss})``. ``latent_unit``: see :func:`o3d_units`; ``weight``: see
     :func:`masked_huber_loss`.
     """
-    from csnap_lib.targets import PARAM_DIM, PARAM_GROUPS
-
     _check_map(pred, "pred params", PARAM_DIM)
     units = o3d_units(cfg, latent_unit)
     parts = {g: masked_huber_loss(pred[:, PARAM_GROUPS[g]], target[:, PARAM_GROUPS[g]], mask, units[g],
@@ -235,61 +235,6 @@ def semantic_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"semantic_loss: target must be (B, h, w) = {(logits.shape[0], *logits.shape[2:])}, "
                          f"got {tuple(target.shape)}")
     return torch.nn.functional.cross_entropy(logits, target.long())
-
-
-def facing_bin_centres(bins: int) -> torch.Tensor:
-    """Centres (degrees) of ``bins`` equal bins of the facing angle over [-180, 180) (180 is -180): bin ``k``
-    covers ``[-180 + k w, -180 + (k + 1) w)`` with ``w = 360 / bins`` (notebook 06)."""
-    if int(bins) < 3:
-        raise ValueError(f"facing bins: need at least 3, got {bins}")
-    w = 360.0 / int(bins)
-    return -180.0 + w * (torch.arange(int(bins), dtype=torch.float32) + 0.5)
-
-
-def facing_soft_labels(angle_deg: torch.Tensor, bins: int, sigma_bins: float = 1.0) -> torch.Tensor:
-    """Soft class labels of facing angles ``(...,)`` -> ``(..., bins)``: a Gaussian of the circular distance to
-    each bin centre (``sigma_bins`` bins wide), normalised to sum to 1 (notebook 06).
-
-    Neighbouring bins share the label, so a prediction one bin off costs less than one half a turn off, and
-    the probabilities around the peak locate the angle within a bin (``inference.facing_from_logits``).
-    """
-    if not sigma_bins > 0:
-        raise ValueError(f"sigma_bins must be positive, got {sigma_bins}")
-    centres = facing_bin_centres(bins).to(angle_deg.device)
-    # (..., bins) in [-180, 180)
-    d = torch.remainder(angle_deg.unsqueeze(-1) - centres + 180.0, 360.0) - 180.0
-    logits = -0.5 * (d / (sigma_bins * 360.0 / bins)) ** 2
-    return torch.softmax(logits, dim=-1)
-
-
-def facing_loss(logits: torch.Tensor, target_deg: torch.Tensor, weight: torch.Tensor | None = None,
-                sigma_bins: float = 1.0) -> torch.Tensor:
-    """``L_facing``: cross-entropy of the facing-angle bins against soft labels, at the cells with a target.
-
-    ``logits`` ``(B, bins, h, w)``; ``target_deg`` ``(B, h, w)`` in degrees, NaN where there is no target
-    (``targets.build_targets``' ``facing``: the cells owned by a camera, laptop or mug); ``weight``
-    ``(B, 1, h, w)``: a weighted mean over those cells (the object balance), a plain mean when ``None``. With no
-    target cell the loss is 0 (still connected to the graph). The course's addition, not in the paper.
-    """
-    _check_map(logits, "facing logits")
-    if target_deg.shape != (logits.shape[0], *logits.shape[2:]):
-        raise ValueError(f"facing_loss: target must be (B, h, w) = {(logits.shape[0], *logits.shape[2:])}, "
-                         f"got {tuple(target_deg.shape)}")
-    valid = torch.isfinite(target_deg)  # (B, h, w)
-    if weight is None:
-        w = valid.to(logits.dtype)
-    else:
-        if weight.shape != (logits.shape[0], 1, *logits.shape[2:]):
-            raise ValueError(f"facing_loss: weight must be (B, 1, h, w), got {tuple(weight.shape)}")
-        w = torch.where(valid, weight[:, 0].to(logits.dtype), torch.zeros((), dtype=logits.dtype,
-                                                                           device=logits.device))
-    if not bool(valid.any()):
-        return logits.sum() * 0.0
-    labels = facing_soft_labels(torch.nan_to_num(target_deg[valid]), logits.shape[1], sigma_bins)  # (n, bins)
-    logp = torch.log_softmax(logits.permute(0, 2, 3, 1)[valid].float(), dim=-1)  # (n, bins)
-    ce = -(labels * logp).sum(-1)  # (n,)
-    wv = w[valid]
-    return (ce * wv).sum() / wv.sum().clamp(min=1e-12)
 
 
 def centersnap_loss(outputs: dict, targets: dict, cfg=None) -> tuple[torch.Tensor, dict]:

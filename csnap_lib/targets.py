@@ -32,7 +32,7 @@ The shape codes come from the frozen auto-encoder as a ``{shape_id: (128,) code}
 coordinate ``(u, v) = (8j + 3.5, 8i + 3.5)`` (integer pixel coordinates are pixel centres, see ``geometry``).
 Gaussians are evaluated at the cell centres, so a peak lands on the cell nearest to the object's centre.
 
-**The 141 channels** (:data:`LATENT`, :data:`ROTATION`, :data:`TRANSLATION`, :data:`SCALE`):
+**The 141 channels** (``layout``: ``LATENT``, ``ROTATION``, ``TRANSLATION``, ``SCALE``):
 ``[0:128]`` shape code, ``[128:137]`` rotation row-major, ``[137:140]`` translation (m), ``[140]`` scale (m).
 For bottle, bowl and can the rotation is canonicalised (``geometry.canonicalize_rotation``): their twist
 about the symmetry axis is unobservable, so the network is asked for one representative.
@@ -52,21 +52,15 @@ from __future__ import annotations
 from typing import Callable, Mapping
 
 import numpy as np
+import torch
 
-from csnap_lib import geometry
-from csnap_lib.config import net_config
+from . import geometry
+from .config import MIN_PIXELS_REFERENCE_SIZE, net_config
+from .facing import object_angles
+from .geometry import NUM_CLASSES
+from .layout import CODE_DIM, LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
-# ---- the 141-D object-centric parameter vector -----------------------------------------------------
-LATENT_DIM = 128
-PARAM_DIM = 141
-LATENT = slice(0, 128)  # shape code of the frozen auto-encoder
-ROTATION = slice(128, 137)  # 3x3 rotation, row-major (canonicalised for bottle, bowl, can)
-TRANSLATION = slice(137, 140)  # camera-frame position of the canonical origin (m)
-SCALE = slice(140, 141)  # metric bounding-box diagonal (m)
-PARAM_GROUPS = {"latent": LATENT, "rotation": ROTATION, "translation": TRANSLATION, "scale": SCALE}
-NUM_CLASSES = 7  # background + 6 categories (geometry.CLASS_NAMES)
 MASK_COV_CONCENTRATION = 0.8  # the official code's _PEAK_CONCENTRATION
-REFERENCE_AREA = 320 * 240  # min_visible_pixels is given at the course resolution and scaled with the area
 LATENT_UNIT_FRACTION = 0.1  # automatic latent unit: this fraction of the codes' spread
 _SPREAD_CACHE: dict = {}  # id(codes) -> (codes, n, spread); holds the dict itself so its id is not reused
 
@@ -198,7 +192,7 @@ def lookup_codes(codes: Codes, shape_ids, wanted=None) -> np.ndarray:
     """
     ids = np.asarray(shape_ids, dtype=np.int64)
     wanted = np.ones(len(ids), bool) if wanted is None else np.asarray(wanted, dtype=bool)
-    out = np.zeros((len(ids), LATENT_DIM), dtype=np.float32)
+    out = np.zeros((len(ids), CODE_DIM), dtype=np.float32)
     for k in np.nonzero(wanted)[0]:
         sid = int(ids[k])
         if callable(codes):
@@ -209,8 +203,8 @@ def lookup_codes(codes: Codes, shape_ids, wanted=None) -> np.ndarray:
                                  f"{len(codes)} ids -- were they computed for this split?")
             z = codes[sid]
         z = np.asarray(z, dtype=np.float32).reshape(-1)
-        if z.shape != (LATENT_DIM,) or not np.all(np.isfinite(z)):
-            raise ValueError(f"shape code of {sid}: expected {LATENT_DIM} finite numbers, got shape {z.shape}")
+        if z.shape != (CODE_DIM,) or not np.all(np.isfinite(z)):
+            raise ValueError(f"shape code of {sid}: expected {CODE_DIM} finite numbers, got shape {z.shape}")
         out[k] = z
     return out
 
@@ -233,8 +227,9 @@ def param_vectors(scene: dict, codes: Codes, wanted=None) -> np.ndarray:
 
 
 def min_pixels_at(min_visible_pixels: int, h: int, w: int) -> int:
-    """``min_visible_pixels`` (given at 320x240) scaled to an ``h x w`` image, at least 1."""
-    return max(1, int(round(min_visible_pixels * h * w / REFERENCE_AREA)))
+    """``min_visible_pixels`` (given at ``config.MIN_PIXELS_REFERENCE_SIZE``) scaled to an ``h x w`` image, at least 1."""
+    ref_h, ref_w = MIN_PIXELS_REFERENCE_SIZE
+    return max(1, int(round(min_visible_pixels * h * w / (ref_h * ref_w))))
 
 
 def block_mean_depth(depth, stride: int = 8) -> np.ndarray:
@@ -273,7 +268,7 @@ def heatmap_targets(scene: dict, cfg=None, *, heatmap: str | None = None, stride
     defaults); keyword arguments override single ones.
 
     An object gets a heatmap peak when it is a category object (class 1-6; distractors are background),
-    has at least ``min_visible_pixels`` visible pixels (scaled from 320x240 to this image size) and its
+    has at least ``min_visible_pixels`` visible pixels (scaled from ``config.MIN_PIXELS_REFERENCE_SIZE`` to this image size) and its
     centre lies inside the image. Objects without a peak own no cell.
     """
     net = _net(cfg)
@@ -361,27 +356,12 @@ def build_targets(scene: dict, codes: Codes, cfg=None, **settings) -> dict:
 
     # the facing angle of cameras, laptops and mugs (classified by the network into NetConfig.facing_bins bins)
     facing = np.full(mask.shape, np.nan, dtype=np.float32)
-    angles = facing_angles(scene)
+    angles = object_angles(scene)
     if np.any(mask):
         facing[mask] = angles[owner[mask]]
 
     out.update(params=params, semantic=semantic, depth=block_mean_depth(scene["depth"], stride),
                latent_unit=latent_unit(codes, net), weight=weight, facing=facing)
-    return out
-
-
-def facing_angles(scene: dict) -> np.ndarray:
-    """Each object's facing angle in degrees ``(N,)`` (``geometry.facing_angle_deg``), NaN unless it is a
-    camera, laptop or mug (``geometry.FACING_CLASS_IDS``) (notebook 06)."""
-    T = np.asarray(scene["T_cam_obj"], dtype=np.float64)
-    cls = np.asarray(scene["class_ids"], dtype=np.int64)
-    out = np.full(len(cls), np.nan, dtype=np.float32)
-    for k in range(len(cls)):
-        if int(cls[k]) in geometry.FACING_CLASS_IDS:
-            try:
-                out[k] = geometry.facing_angle_deg(T[k, :3, :3], T[k, :3, 3])
-            except ValueError:  # seen straight from above: no way it faces
-                pass
     return out
 
 
@@ -437,7 +417,7 @@ def toy_scene(rng: np.random.Generator, width: int = 320, height: int = 240, cla
 
 def random_codes(shape_ids, rng: np.random.Generator, spread: float = 1.0) -> dict:
     """Random stand-in shape codes ``{shape_id: (128,) float32}`` for tests and demos (notebook 06)."""
-    return {int(s): (spread * rng.standard_normal(LATENT_DIM)).astype(np.float32) for s in np.unique(shape_ids)}
+    return {int(s): (spread * rng.standard_normal(CODE_DIM)).astype(np.float32) for s in np.unique(shape_ids)}
 
 
 def code_spread(codes: Mapping[int, np.ndarray]) -> float:
@@ -482,8 +462,6 @@ def stack_targets(targets: list[dict], device=None) -> dict:
     ``depth (B, 1, h, w)``, ``semantic (B, h, w)`` int64 and, when the dicts hold them, ``weight (B, 1, h, w)``,
     ``facing (B, h, w)`` (degrees, NaN = no target) and ``latent_unit (B,)``.
     """
-    import torch
-
     if not targets:
         raise ValueError("stack_targets: expected a non-empty list of target dicts")
 

@@ -8,18 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import geometry, inference, losses, paths
+from csnap_lib import evaluate, geometry, inference, paths
 from csnap_lib.config import preset
+from csnap_lib.facing import soft_labels
+from csnap_lib.layout import PARAM_DIM, ROTATION, SCALE, TRANSLATION
 from csnap_lib.models.autoencoder import build_autoencoder
 from csnap_lib.models.centersnap import CenterSnap
-from csnap_lib.targets import PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 CFG = preset("tiny")
 SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 
 
 def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation="peak", class_id=4,
-                       facing=None, facing_mode="classified", min_confidence=0.5, rotation_bias=None,
+                       facing=None, facing_mode="combined", min_confidence=0.5, rotation_bias=None,
                        rotation="up_first"):
     """A predictor whose network outputs constant maps: no peak, or one planted at ``peak_cell``; with
     ``facing`` (degrees) the facing bins say that angle."""
@@ -34,7 +35,7 @@ def _planted_predictor(peak_cell=None, t=(0.05, -0.02, 0.9), s=0.2, translation=
         model.params_head.predictor.bias[SCALE] = s
         model.semantic_head.predictor.bias[class_id] = 5.0  # "can" everywhere by default
         if facing is not None:
-            labels = losses.facing_soft_labels(torch.tensor([float(facing)]), CFG.net.facing_bins)[0]
+            labels = soft_labels(torch.tensor([float(facing)]), CFG.net.facing_bins)[0]
             model.params_head.predictor.bias[PARAM_DIM:] = torch.log(labels + 1e-6)
     pred = inference.Predictor(model, build_autoencoder(CFG.ae), CFG, translation=translation,
                                facing=facing_mode, facing_min_confidence=min_confidence,
@@ -261,12 +262,12 @@ def test_failure_causes_name_each_kind_of_error():
             _record(5, centres[1]),  # the mug, named laptop
             _record(4, (0.0, -0.3, 1.2), pixel=(50, 5)),  # a can on the distractor
             _record(4, (0.5, 0.5, 2.0), pixel=(1, 1))]  # a can on the table
-    causes = inference.failure_causes(dets, scene, min_visible_pixels=20)
+    causes = evaluate.failure_causes(dets, scene, min_visible_pixels=20)
     kinds = sorted((c, k, i) for c, _, k, i in causes)
     assert kinds == sorted([("facing the wrong way", 0, 0), ("false peak on a distractor", 2, 4),
                             ("false peak elsewhere", 3, -1), ("false peak elsewhere", 1, -1),
                             ("class confusion", 1, 1), ("occluded or small", -1, 2), ("no peak", -1, 3)])
-    assert all(c in inference.FAILURE_CAUSES for c, *_ in causes)
+    assert all(c in evaluate.FAILURE_CAUSES for c, *_ in causes)
     assert "mug named laptop" in dict((c, d) for c, d, *_ in causes)["class confusion"]
     perfect = [_record(c, centres[k]) for k, c in enumerate(scene["class_ids"]) if c > 0]
-    assert inference.failure_causes(perfect, scene, min_visible_pixels=20) == []
+    assert evaluate.failure_causes(perfect, scene, min_visible_pixels=20) == []

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import geometry, inference, targets
+from csnap_lib import geometry, inference, layout, targets
 
 
 def _brute_force_peaks(h, threshold):
@@ -128,7 +128,7 @@ def test_up_first_keeps_the_y_column_and_takes_the_best_turn_about_it():
 
 def test_read_vectors_and_split_params():
     rng = np.random.default_rng(3)
-    maps = rng.normal(size=(targets.PARAM_DIM, 5, 7)).astype(np.float32)
+    maps = rng.normal(size=(layout.PARAM_DIM, 5, 7)).astype(np.float32)
     peaks = [(1, 2, 0.9), (4, 6, 0.5)]
     vec = inference.read_vectors(maps, peaks)
     np.testing.assert_array_equal(vec, maps[:, [1, 4], [2, 6]].T)
@@ -152,7 +152,7 @@ def test_read_vectors_and_split_params():
 
 
 def test_peak_classes():
-    logits = torch.zeros(targets.NUM_CLASSES, 4, 4)
+    logits = torch.zeros(geometry.NUM_CLASSES, 4, 4)
     logits[0, 1, 1] = 5.0  # background wins here...
     logits[3, 1, 1] = 2.0  # ...but the best category is 3
     logits[5, 2, 3] = 4.0
@@ -192,34 +192,3 @@ def test_subcell_offsets_recover_a_fractional_centre():
     assert np.allclose(inference.subcell_offsets(np.ones((5, 5)), [(2, 2, 1.0)]), [[0.0, 0.0]])
 
 
-def test_facing_from_logits_recovers_angles_between_bin_centres():
-    from csnap_lib import losses
-
-    truth = torch.tensor([-179.0, -100.0, -3.7, 0.0, 41.2, 97.5, 180.0])
-    logits = torch.log(losses.facing_soft_labels(truth, 24) + 1e-9)  # (7, 24)
-    ang, conf = inference.facing_from_logits(logits)
-    err = (ang - truth.numpy() + 180.0) % 360.0 - 180.0
-    assert np.all(np.abs(err) < 1.0) and np.all((ang > -180.0) & (ang <= 180.0))
-    assert np.all(conf > 0.8)
-    flat_ang, flat_conf = inference.facing_from_logits(torch.zeros(1, 24))  # no idea: 3 of 24 bins
-    assert np.isclose(flat_conf[0], 3 / 24)
-    assert inference.facing_from_logits(torch.zeros(0, 24))[0].shape == (0,)
-    with pytest.raises(ValueError, match="bins"):
-        inference.facing_from_logits(torch.zeros(3))
-
-
-def test_combine_facing_averages_agreeing_angles_and_falls_back_to_the_confident_bins():
-    bins = np.array([10.0, 170.0, 0.0, 0.0, 90.0, 0.0])
-    conf = np.array([0.2, 0.2, 0.9, 0.2, 0.2, 0.9])
-    reg = np.array([30.0, -170.0, 100.0, 100.0, np.nan, np.nan])
-    a, use = inference.combine_facing(bins, conf, reg, min_confidence=0.5, agree_deg=45.0)
-    np.testing.assert_allclose(a[:2], [20.0, 180.0], atol=1e-9)  # circular means (the second wraps round)
-    assert a[2] == 0.0 and use[2]  # disagree, bins confident: the bins
-    assert np.isnan(a[3]) and not use[3]  # disagree, bins unsure: nothing to change
-    assert np.isnan(a[4]) and not use[4]  # no regressed angle, bins unsure
-    assert a[5] == 0.0 and use[5]
-    assert use[:2].all()
-    a_wide, _ = inference.combine_facing(bins, conf, reg, agree_deg=120.0)
-    assert abs(a_wide[2] - 50.0) < 1e-9  # within a 120-degree window the 100-degree gap is averaged too
-    with pytest.raises(ValueError, match="lengths"):
-        inference.combine_facing(bins, conf, reg[:3])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import losses, targets
+from csnap_lib import geometry, layout, losses, targets
 from csnap_lib.config import NetConfig
 
 
@@ -19,7 +19,7 @@ def batch():
 
 
 def _perfect_outputs(t):
-    onehot = torch.nn.functional.one_hot(t["semantic"], targets.NUM_CLASSES).permute(0, 3, 1, 2).float()
+    onehot = torch.nn.functional.one_hot(t["semantic"], geometry.NUM_CLASSES).permute(0, 3, 1, 2).float()
     return {"heatmap": t["heatmap"].clone(), "params": t["params"].clone(), "depth": t["depth"].clone(),
             "semantic": 100.0 * onehot}
 
@@ -59,9 +59,9 @@ def test_errors_are_measured_in_group_units(batch):
     cfg = NetConfig()
     mask = batch["mask"]
     pred = batch["params"].clone()
-    pred[:, targets.TRANSLATION] += 2 * cfg.translation_unit_m  # 2 cm everywhere
-    pred[:, targets.ROTATION] += 0.5 * cfg.rotation_unit
-    pred[:, targets.LATENT] += 3 * batch["latent_unit"][0]
+    pred[:, layout.TRANSLATION] += 2 * cfg.translation_unit_m  # 2 cm everywhere
+    pred[:, layout.ROTATION] += 0.5 * cfg.rotation_unit
+    pred[:, layout.LATENT] += 3 * batch["latent_unit"][0]
     _, parts = losses.o3d_loss(pred, batch["params"], mask, cfg, batch["latent_unit"][0])
     assert parts["latent"].item() == pytest.approx(2.5, rel=1e-4)  # huber(3) = 3 - 1/2
     assert parts["translation"].item() == pytest.approx(1.5, rel=1e-4)  # huber(2) = 2 - 1/2
@@ -74,7 +74,7 @@ def test_errors_are_measured_in_group_units(batch):
 
 
 def test_empty_mask_gives_zero_with_a_graph():
-    pred = torch.randn(1, targets.PARAM_DIM, 4, 5, requires_grad=True)
+    pred = torch.randn(1, layout.PARAM_DIM, 4, 5, requires_grad=True)
     loss, _ = losses.o3d_loss(pred, torch.zeros_like(pred), torch.zeros(1, 1, 4, 5, dtype=torch.bool),
                               latent_unit=1.0)
     assert loss.item() == 0.0
@@ -152,49 +152,6 @@ def test_balanced_loss_needs_the_weight_map(batch):
     _, balanced = losses.centersnap_loss(out, batch)
     # a constant error is the same per cell, so the weighted and the plain mean agree
     assert balanced["rotation"].item() == pytest.approx(plain["rotation"].item(), rel=1e-5)
-
-
-def test_facing_soft_labels_peak_at_the_nearest_bin_and_wrap_around():
-    centres = losses.facing_bin_centres(24)
-    assert centres[0].item() == pytest.approx(-172.5) and centres[-1].item() == pytest.approx(172.5)
-    lab = losses.facing_soft_labels(torch.tensor([-172.5, 179.0, 10.0]), 24)
-    assert torch.allclose(lab.sum(-1), torch.ones(3))
-    assert lab.argmax(-1).tolist() == [0, 23, 12]
-    assert lab[0, 23] == pytest.approx(lab[0, 1].item(), rel=1e-5)  # -172.5 sits between bins 23 and 1
-    assert lab[1, 0] > lab[1, 22]  # 179 is 6.5 degrees from bin 0 (-172.5) across the wrap, 21.5 from bin 22
-    with pytest.raises(ValueError, match="at least 3"):
-        losses.facing_bin_centres(2)
-
-
-def test_facing_loss_prefers_the_true_angle_and_ignores_cells_without_target():
-    target = torch.full((1, 2, 3), float("nan"))
-    target[0, 0, 0], target[0, 1, 2] = 40.0, -120.0
-    good = torch.log(losses.facing_soft_labels(torch.nan_to_num(target), 24)).permute(0, 3, 1, 2)  # (1, 24, 2, 3)
-    bad = good.roll(12, dims=1)  # the same shape of belief, half a turn off
-    assert losses.facing_loss(good, target) < losses.facing_loss(bad, target) - 1.0
-    noisy = good.clone()
-    noisy[:, :, 0, 1] = 50 * torch.randn(24)  # a cell without target: changes nothing
-    assert losses.facing_loss(noisy, target).item() == pytest.approx(losses.facing_loss(good, target).item())
-    # the weighted mean over the two target cells: weights 0.5 (the 40-degree cell, predicted half a turn off)
-    # and 2.0 (the -120 cell, right); the weight of the cell without target does not count
-    w = torch.zeros(1, 1, 2, 3)
-    w[0, 0, 0, 0], w[0, 0, 1, 2], w[0, 0, 0, 1] = 0.5, 2.0, 7.0
-    half = good.clone()
-    half[:, :, 0, 0] = bad[:, :, 0, 0]
-
-    def ce(angle, logits):
-        return -(losses.facing_soft_labels(torch.tensor(angle), 24) * torch.log_softmax(logits, 0)).sum()
-
-    expect = (0.5 * ce(40.0, bad[0, :, 0, 0]) + 2.0 * ce(-120.0, good[0, :, 1, 2])) / 2.5
-    assert losses.facing_loss(half, target, w).item() == pytest.approx(expect.item(), rel=1e-5)
-    # gradients stay finite with NaN targets in the map, and reach only the target cells
-    x = torch.randn(1, 24, 2, 3, requires_grad=True)
-    losses.facing_loss(x, target, w).backward()
-    assert torch.isfinite(x.grad).all() and (x.grad[0, :, 0, 1] == 0).all() and (x.grad[0, :, 1, 2] != 0).any()
-    empty = losses.facing_loss(good.requires_grad_(True), torch.full((1, 2, 3), float("nan")))
-    assert empty.item() == 0.0 and empty.requires_grad
-    with pytest.raises(ValueError, match="target must be"):
-        losses.facing_loss(good, target[:, :1])
 
 
 def test_total_includes_the_facing_term(batch):

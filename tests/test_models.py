@@ -6,11 +6,12 @@ import pytest
 import torch
 
 from csnap_lib.config import PRESET_NAMES, preset
+from csnap_lib.geometry import NUM_CLASSES
+from csnap_lib.layout import PARAM_DIM
 from csnap_lib.models import centersnap
 from csnap_lib.models.backbone import ResNet18FPN
 from csnap_lib.models.centersnap import CenterSnap
 from csnap_lib.models.heads import FusedMergeHeads
-from csnap_lib.targets import NUM_CLASSES, PARAM_DIM
 
 
 @pytest.fixture(scope="module")

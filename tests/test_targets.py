@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from csnap_lib import geometry, inference, targets
+from csnap_lib import geometry, inference, layout, targets
 from csnap_lib.config import NetConfig, preset
 
 
@@ -16,7 +16,7 @@ def _round_trip(scene, tg, stride=8, threshold=0.3, codes=None):
     pix = inference.cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride)
     vec = inference.read_vectors(tg["params"], peaks)
     code, R, t, s = inference.split_params(vec)
-    onehot = np.eye(targets.NUM_CLASSES)[tg["semantic"]].transpose(2, 0, 1)  # perfect logits (7, h, w)
+    onehot = np.eye(geometry.NUM_CLASSES)[tg["semantic"]].transpose(2, 0, 1)  # perfect logits (7, h, w)
     cls, _ = inference.peak_classes(10.0 * onehot, peaks)
     found = set()
     for k_peak, (u, v) in enumerate(pix):
@@ -131,8 +131,8 @@ def test_symmetric_rotation_is_canonicalised():
         twisted["T_cam_obj"][k, :3, :3] = scene["T_cam_obj"][k, :3, :3] @ geometry.rot_y(0.7)
     new = targets.param_vectors(twisted, codes)
     np.testing.assert_allclose(new[0], base[0], atol=1e-6)  # bottle: the twist about y is gone
-    assert np.abs(new[1, targets.ROTATION] - base[1, targets.ROTATION]).max() > 0.1  # mug: kept
-    R = new[0, targets.ROTATION].reshape(3, 3)
+    assert np.abs(new[1, layout.ROTATION] - base[1, layout.ROTATION]).max() > 0.1  # mug: kept
+    R = new[0, layout.ROTATION].reshape(3, 3)
     assert R[0, 2] == pytest.approx(R[2, 0], abs=1e-6)  # the canonical member has a symmetric x-z block
 
 

@@ -40,15 +40,20 @@ bf16 autocast on CPUs with native bf16 (AMX / AVX512-BF16), fp32 otherwise; CUDA
 from __future__ import annotations
 
 import contextlib
+import copy
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
-from csnap_lib.config import net_config
-from csnap_lib.models.backbone import ResNet18FPN
-from csnap_lib.models.heads import FusedMergeHeads, MergeHead
-from csnap_lib.targets import NUM_CLASSES, PARAM_DIM, SCALE, TRANSLATION
+from ..config import Config, net_config
+from ..facing import check_bins
+from ..geometry import NUM_CLASSES
+from ..layout import PARAM_DIM, SCALE, TRANSLATION, check_code_size
+from ..utils import cpu_has_bf16
+from .backbone import ResNet18FPN
+from .heads import FusedMergeHeads, MergeHead
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -66,21 +71,20 @@ _net = net_config  # a Config, a NetConfig or None -> NetConfig
 class CenterSnap(nn.Module):
     """RGB-D -> heatmap, 141-D parameter map, depth and class logits at stride 8 (module docstring) (notebook 05).
 
-    ``CenterSnap(cfg)`` takes a ``Config``, a ``NetConfig`` or ``None`` (defaults).
+    ``CenterSnap(cfg)`` takes a ``Config``, a ``NetConfig`` or ``None`` (defaults); a ``Config``'s code size
+    (``ae.latent_dim``) must be the one of the 141-channel layout (``layout.check_code_size``).
     """
 
     def __init__(self, cfg=None):
         super().__init__()
+        if isinstance(cfg, Config):
+            check_code_size(cfg.ae.latent_dim)
         net = _net(cfg)
-        if net.output_stride != 8:
-            raise ValueError(f"CenterSnap implements output stride 8, got output_stride={net.output_stride}")
-        self.stride = 8
+        self.stride = net.output_stride  # 8: NetConfig refuses any other (the heads are built at stride 8)
         self.backbone = ResNet18FPN(net.stem_channels, net.fpn_channels)
         c, hc = net.fpn_channels, net.head_channels
         self.heatmap_head = MergeHead(c, hc, 1)
-        self.facing_bins = int(net.facing_bins)
-        if self.facing_bins in (1, 2) or self.facing_bins < 0:
-            raise ValueError(f"NetConfig.facing_bins must be 0 (none) or at least 3, got {net.facing_bins}")
+        self.facing_bins = check_bins(net.facing_bins)
         self.params_head = MergeHead(c, hc, PARAM_DIM + self.facing_bins)  # the facing logits ride along
         self.depth_head = MergeHead(c, hc, 1)
         self.semantic_head = MergeHead(c, hc, NUM_CLASSES)
@@ -172,8 +176,6 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     be merged into the preceding convolution's weights and bias: one pass over memory fewer per layer. The
     copy gives the same outputs as ``model.eval()`` up to rounding; it cannot be trained (notebook 05).
     """
-    import copy
-
     folded = copy.deepcopy(model).eval()
     for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
         for i in range(len(seq) - 1):
@@ -217,8 +219,6 @@ def inference_model(model: nn.Module, device=None) -> nn.Module:
 def autocast_dtype(device=None) -> torch.dtype | None:
     """The autocast dtype used on ``device``: bf16 on CUDA with bf16 (else fp16) and on CPUs with native
     bf16 (``utils.cpu_has_bf16``); ``None`` (fp32) otherwise."""
-    from csnap_lib.utils import cpu_has_bf16
-
     device = default_device() if device is None else torch.device(device)
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
@@ -260,8 +260,6 @@ def parameter_table(model: CenterSnap) -> dict:
 
 def count_flops(model: nn.Module, height: int, width: int) -> int:
     """FLOPs (2 x multiply-adds) of one forward pass at batch 1, counted by ``torch.utils.flop_counter``."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     p = next(model.parameters())
     rgb = torch.zeros(1, 3, height, width, device=p.device)
     depth = torch.ones(1, 1, height, width, device=p.device)
