@@ -86,6 +86,8 @@ weights: setup
 # replace the shipped weights and MANIFEST.json with your trained ones (evaluates them on the test split)
 ship-weights: setup
 	$(RUN) $(PY) -m csnap_lib.weights ship --preset course
+	CSNAP_WEIGHTS=shipped $(RUN) $(PY) -m csnap_lib.evaluate --preset course --split test --json results/course_test_shipped.json
+	$(RUN) $(PY) -m csnap_lib.weights ship --preset course --figures results/course_test_shipped.json
 
 bench: setup
 	@mkdir -p results

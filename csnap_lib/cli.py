@@ -110,22 +110,7 @@ def output_dir_problem(path) -> str | None:
 
 def figure_suffixes() -> set:
     """File extensions matplotlib can save a figure as (``{".png", ".pdf", ...}``)."""
+    # matplotlib is loaded only by the commands that save a figure (the others start faster)
     from matplotlib.backend_bases import FigureCanvasBase
 
     return {"." + ext for ext in FigureCanvasBase.get_supported_filetypes()}
-
-
-def _weights_missing(cfg, models=("ae", "net")) -> list[str]:
-    """The kinds in ``models`` (``"ae"``, ``"net"``) for which ``weights.find`` finds no weights for ``cfg``."""
-    from csnap_lib import weights
-
-    return [m for m in models if weights.find(cfg, m) is None]
-
-
-def require_weights(cfg, models=("ae", "net"), note: str = "") -> None:
-    """Raise :class:`UserError` (one line) when weights of ``models`` cannot be found (the shipped ones, else
-    yours; ``weights.find``); the message says what to run and how long it takes."""
-    from csnap_lib import weights
-
-    if _weights_missing(cfg, models):
-        raise UserError(f"no trained weights: {note}{weights.missing_message(cfg, tuple(models))}")

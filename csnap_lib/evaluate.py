@@ -1,56 +1,40 @@
 """Evaluation on held-out data: ``python -m csnap_lib.evaluate --preset course --split test --json PATH``.
 
-Each *section* (``--only NAME ...``, default: all) measures one trained model and returns a dictionary
-that is stored under its name in one JSON file. An existing file at ``PATH`` is read and updated, so the
-sections can be run one at a time; the file is replaced atomically.
+Two *sections* (``--only NAME ...``, default: both) each measure one trained model: ``autoencoder``
+(notebook ``04``: Chamfer distance of the reconstructions) and ``centersnap`` (notebooks ``09`` and ``10``:
+the NOCS mAP, Chamfer distances and timings of the network, direct and refined). The results go into one
+JSON file; an existing file at ``PATH`` is read and updated, so the sections can run one at a time; the file
+is replaced atomically.
 
-Sections: ``autoencoder`` (notebook ``04``), then those of the CenterSnap network.
+The matching of detections to the ground truth lives here too (:func:`match_detections`), with the quick
+check of a training run (:func:`quick_evaluation`, notebook ``07``) and the causes of each error
+(:func:`failure_causes`, notebook ``08``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
+import torch
+from tqdm.auto import tqdm
 
-from .config import Config, preset
-from .geometry import CLASS_NAMES
+from . import dataset, geometry, metrics, refine, shapes, weights
+from .cli import output_dir_problem, output_file_problem, run_cli
+from .config import PRESET_NAMES, SPLITS, Config, preset
+from .geometry import CLASS_NAMES, canonical_to_camera
+from .inference import Predictor
+from .losses import chamfer_distance
+from .models.autoencoder import reconstruct
+from .paths import REPO_ROOT, data_root, ensure_dir
+from .targets import min_pixels_at
 from .utils import atomic_write
-
-SECTIONS: dict = {}
-"""name -> ``fn(cfg, split, progress=True) -> dict``; filled by :func:`register_section`."""
-
-
-FLAT_SECTIONS: set = set()
-"""Sections whose dictionary holds several top-level JSON keys (merged into the file, not nested)."""
-
-
-SECTION_WEIGHTS: dict = {}
-"""Section name -> the trained models it needs (``"ae"``, ``"net"``), checked before any section runs."""
-
-
-def register_section(name: str, flat: bool = False, needs=("ae", "net")):
-    """Decorator: make ``fn(cfg, split, progress=True) -> dict`` the evaluation section ``name``.
-
-    With ``flat=True`` the returned keys are stored at the top level of the JSON instead of under ``name``.
-    """
-
-    def deco(fn):
-        SECTIONS[name] = fn
-        SECTION_WEIGHTS[name] = tuple(needs)
-        if flat:
-            FLAT_SECTIONS.add(name)
-        return fn
-
-    return deco
-
-
-def _split_size(cfg: Config, split: str) -> int:
-    if split not in ("train", "val", "test"):
-        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
-    return {"train": cfg.shapes.n_train, "val": cfg.shapes.n_val, "test": cfg.shapes.n_test}[split]
+from .viz.metrics_plots import plot_ap_curves
 
 
 def per_category_means(values, class_ids) -> dict:
@@ -62,12 +46,12 @@ def per_category_means(values, class_ids) -> dict:
 # ---- shape auto-encoder ---------------------------------------------------------------------------
 
 
-def _chamfer_np(a: np.ndarray, b: np.ndarray, batch: int = 32) -> np.ndarray:
-    """Per-element Chamfer distance of two stacks of clouds ``(M, N, 3)`` and ``(M, K, 3)`` -> ``(M,)``."""
-    import torch
+def _loss_chamfer(a: np.ndarray, b: np.ndarray, batch: int = 32) -> np.ndarray:
+    """Chamfer distance of each pair of two stacks of clouds ``(M, N, 3)`` and ``(M, K, 3)`` -> ``(M,)`` float64.
 
-    from .losses import chamfer_distance
-
+    The auto-encoder's training loss itself (``losses.chamfer_distance``, float32), in batches: notebook 04
+    scores the auto-encoder on what it was trained on. The network's clouds use ``metrics.chamfer_per_category``.
+    """
     out = []
     with torch.no_grad():
         for s in range(0, len(a), batch):
@@ -83,14 +67,12 @@ def sampling_floor(bank, n_points: int, seed: int = 0) -> np.ndarray:
     surface (``shapes.sample_surface`` with its own random stream) is compared with the bank's 2048-point
     ground truth. It is not zero because two random samples of one surface do not coincide.
     """
-    from . import shapes
-
     samples = np.empty((len(bank), n_points, 3), dtype=np.float32)
     for i, sid in enumerate(bank.shape_ids):
         class_id, s = shapes.parse_shape_id(int(sid))
         rng = np.random.default_rng([int(sid), int(seed), 4])
         samples[i] = shapes.sample_surface(shapes.make_shape(class_id, s).mesh, n_points, rng)
-    return _chamfer_np(samples, bank.points)
+    return _loss_chamfer(samples, bank.points)
 
 
 def reconstruction_chamfer(model, bank, n_in: int) -> np.ndarray:
@@ -99,32 +81,24 @@ def reconstruction_chamfer(model, bank, n_in: int) -> np.ndarray:
     The encoder sees each instance's first ``n_in`` ground-truth points (as :func:`train.latent_codes`);
     the decoded points are compared with all 2048.
     """
-    from .models.autoencoder import reconstruct
-
     recon = reconstruct(model, bank.points[:, :n_in])  # (M, n_out, 3)
-    return _chamfer_np(recon, bank.points)
+    return _loss_chamfer(recon, bank.points)
 
 
-def _require_weights(cfg: Config, models=("ae", "net")) -> None:
+def _require_weights(cfg: Config, kinds=weights.KINDS) -> None:
     """A one-line :class:`cli.UserError` when a weight file is missing: evaluation never trains."""
-    from .cli import require_weights
-
-    require_weights(cfg, models, note="evaluation does not train: ")
+    weights.require(cfg, kinds, note="evaluation does not train: ")
 
 
-@register_section("autoencoder", needs=("ae",))
 def evaluate_autoencoder(cfg: Config, split: str = "test", progress: bool = True) -> dict:
     """Chamfer distance of the auto-encoder on a split's (novel) instances, and the sampling floor (notebook 04).
 
     Returns ``chamfer_mean`` (mean over the categories of the per-category means), ``chamfer_per_category``,
     the same for the floor (:func:`sampling_floor` at the decoder's point count), their ratios and counts.
     """
-    from . import shapes
-    from .train import train_or_load
-
     _require_weights(cfg, ("ae",))
-    bank = shapes.shape_bank(split, _split_size(cfg, split))
-    model = train_or_load(cfg, "ae", progress=progress)
+    bank = shapes.shape_bank(split, cfg.instances_per_category(split))
+    model = weights.load(cfg, "ae")[0]
     cd = reconstruction_chamfer(model, bank, cfg.ae.n_in_points)
     floor = sampling_floor(bank, cfg.ae.n_out_points)
     cd_cat = per_category_means(cd, bank.class_ids)
@@ -149,9 +123,6 @@ def evaluate_autoencoder(cfg: Config, split: str = "test", progress: bool = True
 # the NOCS / object-deformnet mAP (3D IoU in the published "nocs" mode, and again in the "exact" mode), and
 # the reconstructed shapes are compared with the true surfaces (Chamfer distance).
 
-NOCS_KEYS = ("iou25", "iou50", "iou75", "5deg2cm", "5deg5cm", "5deg10cm", "10deg2cm", "10deg5cm", "10deg10cm")
-
-
 def nocs_result(scene: dict, detections, min_visible_pixels: int = 0) -> dict:
     """The NOCS result dict of one image: ground truth (category objects with at least
     ``min_visible_pixels`` visible pixels) and predictions (``inference.Detection`` records) (notebook 09).
@@ -159,8 +130,6 @@ def nocs_result(scene: dict, detections, min_visible_pixels: int = 0) -> dict:
     ``gt_RTs``/``pred_RTs`` are 4x4 with the metric scale folded into the rotation block; ``gt_scales`` are the
     canonical box extents (unit diagonal), ``pred_scales`` the NOCS box ``2 max |p|`` of the decoded points.
     """
-    from . import geometry
-
     keep = [i for i, c in enumerate(scene["class_ids"]) if c > 0 and scene["visible_pixels"][i] >= min_visible_pixels]
     T = scene["T_cam_obj"]
     return {
@@ -177,8 +146,6 @@ def nocs_result(scene: dict, detections, min_visible_pixels: int = 0) -> dict:
 
 def default_out_dir(cfg: Config, split: str) -> Path:
     """Where the evaluation writes its figures and table: ``results/<preset>_<split>/`` under the data root."""
-    from .paths import data_root
-
     return data_root() / "results" / f"{cfg.name}_{split}"
 
 
@@ -197,109 +164,225 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     (``ap_direct.png``, ``ap_refined.png``) and ``table.md`` (our rows next to the paper's CAMERA25 rows) into
     ``out_dir`` (default :func:`default_out_dir`).
     """
-    import time
-
-    import matplotlib.pyplot as plt
-    from tqdm.auto import tqdm
-
-    from . import dataset, metrics, refine, shapes
-    from .geometry import canonical_to_camera
-    from .inference import Predictor, match_detections
-    from .paths import REPO_ROOT, ensure_dir
-    from .targets import min_pixels_at
-    from .viz.metrics_plots import plot_ap_curves
-
     if predictor is None:
         _require_weights(cfg)
         predictor = Predictor.from_cache(cfg)
     files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
-    direct, refined = [], []
-    canon_pred, canon_gt, cam_pred, cam_gt, chamfer_cls = [], [], [], [], []
-    canon_ref, cam_ref, n_fitted = [], [], 0
     decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
-    t_net = t_rec = t_ref = 0.0
-    n_ref = 0
+    run = _SplitRun()
     for f in tqdm(files, desc=f"evaluating {cfg.name}/{split}", disable=not progress):
-        scene = dataset.load_scene(f)
+        run.add_scene(dataset.load_scene(f), predictor, cfg, refine_poses, decoder)
+    variants = [("direct", run.direct, "nocs"), ("direct_exact_iou", run.direct, "exact")]
+    if refine_poses:
+        variants.insert(1, ("refined", run.refined, "nocs"))
+    out, curves = {}, {}
+    for name, results, mode in variants:
+        out[name], iou_aps, pose_aps = nocs_summary(results, mode)
+        if name != "direct_exact_iou":
+            curves[name] = (iou_aps, pose_aps)
+    out["reconstruction"] = run.chamfers(run.canon_pred, run.cam_pred)
+    if refine_poses:
+        out["reconstruction_refined"] = {**run.chamfers(run.canon_ref, run.cam_ref), "fitted": run.n_fitted}
+    n = max(len(files), 1)
+    out["timing"] = {"scenes": len(files), "network_ms_mean": run.t_net / n, "reconstruction_ms_mean": run.t_rec / n,
+                     "detections": run.n_ref} | ({"refine_ms_per_object": run.t_ref / max(run.n_ref, 1)}
+                                                  if refine_poses else {})
+    out_dir = ensure_dir(Path(out_dir or default_out_dir(cfg, split)))
+    out["outputs"] = _write_outputs(out, curves, out_dir, f"{cfg.name}/{split}", len(files), decoder is not None)
+    return out
+
+
+class _SplitRun:
+    """What :func:`evaluate_network` collects scene by scene: NOCS results, matched clouds, timings."""
+
+    def __init__(self):
+        self.direct, self.refined = [], []
+        self.canon_pred, self.canon_gt, self.cam_pred, self.cam_gt, self.classes = [], [], [], [], []
+        self.canon_ref, self.cam_ref, self.n_fitted = [], [], 0
+        self.t_net = self.t_rec = self.t_ref = 0.0
+        self.n_ref = 0
+
+    def add_scene(self, scene: dict, predictor, cfg: Config, refine_poses: bool, decoder) -> None:
+        """Predict one scene, refine (when asked) and keep its results and its matched objects' clouds."""
         h, w = scene["depth"].shape
         dets = predictor(scene["rgb"], scene["depth"], scene["K"])
-        t_net += predictor.timings["network_ms"]
-        t_rec += predictor.timings["reconstruction_ms"]
+        self.t_net += predictor.timings["network_ms"]
+        self.t_rec += predictor.timings["reconstruction_ms"]
         t0 = time.perf_counter()
         ref = (refine.refine_detections(dets, scene["depth"], scene["K"], shape_decoder=decoder) if refine_poses
                else dets)
-        t_ref += 1000 * (time.perf_counter() - t0)
-        n_ref += len(dets)
+        self.t_ref += 1000 * (time.perf_counter() - t0)
+        self.n_ref += len(dets)
         mv = min_pixels_at(cfg.net.min_visible_pixels, h, w)
-        direct.append(nocs_result(scene, dets, mv))
-        refined.append(nocs_result(scene, ref, mv))
+        self.direct.append(nocs_result(scene, dets, mv))
+        self.refined.append(nocs_result(scene, ref, mv))
         for k, i, _ in match_detections(dets, scene):
             cid, seed = shapes.parse_shape_id(int(scene["shape_ids"][i]))
             true = shapes.make_shape(cid, seed).points  # (2048, 3) canonical ground truth
             T = scene["T_cam_obj"][i]
-            canon_pred.append(dets[k].points_canon)
-            canon_gt.append(true)
-            cam_pred.append(dets[k].points_cam)
-            canon_ref.append(ref[k].points_canon)
-            cam_ref.append(ref[k].points_cam)  # refine_detections keeps it in step with the refined pose and shape
+            self.canon_pred.append(dets[k].points_canon)
+            self.canon_gt.append(true)
+            self.cam_pred.append(dets[k].points_cam)
+            self.canon_ref.append(ref[k].points_canon)
+            self.cam_ref.append(ref[k].points_cam)  # refine_detections keeps it in step with the refined pose and shape
             fit = ref[k].extras.get("shape_fit")
-            n_fitted += int(fit is not None and fit.accepted)
-            cam_gt.append(canonical_to_camera(true, T[:3, :3], T[:3, 3], scene["scales"][i]))
-            chamfer_cls.append(cid)
-    th = metrics.DEFAULT_THRESHOLDS
-    out = {}
-    variants = [("direct", direct, "nocs"), ("direct_exact_iou", direct, "exact")]
-    if refine_poses:
-        variants.insert(1, ("refined", refined, "nocs"))
-    for name, res, mode in variants:
-        iou_aps, pose_aps, _, _ = metrics.nocs_map(res, th["degree"], th["shift"], th["iou"], iou_mode=mode,
-                                                   progress=False)
-        summary = metrics.summarize(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"])
-        out[name] = {k: round(float(summary[k]), 2) for k in NOCS_KEYS}
-        out[name]["per_class"] = {c: {k: round(float(v[k]), 2) for k in NOCS_KEYS} for c, v in summary["per_class"].items()}
-        if name != "direct_exact_iou":
-            out[f"_curves_{name}"] = (iou_aps, pose_aps)
-    def chamfers(canon, cam) -> dict:
-        if chamfer_cls:
-            cd_mean, cd_cls = metrics.chamfer_per_category(canon, canon_gt, chamfer_cls)
-            cam_mean, cam_cls = metrics.chamfer_per_category(cam, cam_gt, chamfer_cls)
+            self.n_fitted += int(fit is not None and fit.accepted)
+            self.cam_gt.append(canonical_to_camera(true, T[:3, :3], T[:3, 3], scene["scales"][i]))
+            self.classes.append(cid)
+
+    def chamfers(self, canon: list, cam: list) -> dict:
+        """Chamfer distances of the matched objects' clouds ``canon`` / ``cam`` to the truth, per category."""
+        if self.classes:
+            cd_mean, cd_cls = metrics.chamfer_per_category(canon, self.canon_gt, self.classes)
+            cam_mean, cam_cls = metrics.chamfer_per_category(cam, self.cam_gt, self.classes)
         else:  # nothing matched (an untrained model): no reconstruction to measure
             cd_mean, cd_cls, cam_mean, cam_cls = None, {}, None, {}
         return {"chamfer_mean": cd_mean, "chamfer_per_category": cd_cls, "chamfer_camera_frame_mean_m2": cam_mean,
-                "chamfer_camera_frame_per_category_m2": cam_cls, "matched_objects": len(chamfer_cls)}
+                "chamfer_camera_frame_per_category_m2": cam_cls, "matched_objects": len(self.classes)}
 
-    out["reconstruction"] = chamfers(canon_pred, cam_pred)
-    if refine_poses:
-        out["reconstruction_refined"] = {**chamfers(canon_ref, cam_ref), "fitted": n_fitted}
-    cd_cls = out["reconstruction"]["chamfer_per_category"]
-    cd_ref_cls = out["reconstruction_refined"]["chamfer_per_category"] if refine_poses else None
-    n = max(len(files), 1)
-    out["timing"] = {"scenes": len(files), "network_ms_mean": t_net / n, "reconstruction_ms_mean": t_rec / n,
-                     "detections": n_ref} | ({"refine_ms_per_object": t_ref / max(n_ref, 1)} if refine_poses else {})
-    out_dir = ensure_dir(Path(out_dir or default_out_dir(cfg, split)))
-    curves = ("direct", "refined") if refine_poses else ("direct",)
-    for name in curves:
-        iou_aps, pose_aps = out.pop(f"_curves_{name}")
+
+def nocs_summary(results: list, iou_mode: str = "nocs") -> tuple[dict, np.ndarray, np.ndarray]:
+    """The NOCS figures of a list of result dicts (:func:`nocs_result`), rounded to 0.01 (notebook 09).
+
+    Returns ``(figures, iou_aps, pose_aps)``: ``figures`` holds ``metrics.SUMMARY_KEYS`` (in percent) and
+    ``per_class``; the AP arrays are those of ``metrics.nocs_map`` (for the curves).
+    """
+    th = metrics.DEFAULT_THRESHOLDS
+    iou_aps, pose_aps, _, _ = metrics.nocs_map(results, th["degree"], th["shift"], th["iou"], iou_mode=iou_mode,
+                                               progress=False)
+    summary = metrics.summarize(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"])
+    keys = metrics.SUMMARY_KEYS
+    figures = {k: round(float(summary[k]), 2) for k in keys}
+    figures["per_class"] = {c: {k: round(float(v[k]), 2) for k in keys} for c, v in summary["per_class"].items()}
+    return figures, iou_aps, pose_aps
+
+
+def _write_outputs(out: dict, curves: dict, out_dir: Path, what: str, n_scenes: int, fitted: bool) -> dict:
+    """Write the AP curves (``ap_<variant>.png``) and ``table.md`` into ``out_dir``; returns ``out["outputs"]``."""
+    th = metrics.DEFAULT_THRESHOLDS
+    for name, (iou_aps, pose_aps) in curves.items():
         fig = plot_ap_curves(iou_aps, pose_aps, th["iou"], th["degree"], th["shift"],
-                             title=f"CenterSnap{'-R' if name == 'refined' else ''} on {cfg.name}/{split} ({len(files)} scenes)")
+                             title=f"CenterSnap{'-R' if name == 'refined' else ''} on {what} ({n_scenes} scenes)")
         fig.savefig(out_dir / f"ap_{name}.png", dpi=80, bbox_inches="tight")
         plt.close(fig)
-    table = metrics.results_table_markdown(out["direct"], out.get("refined"), title=f"Ours ({cfg.name} {split}, {len(files)} scenes)",
-                                           refined_name="CenterSnap-R (ICP, shape fit)" if decoder is not None
+    label = what.replace("/", " ")
+    table = metrics.results_table_markdown(out["direct"], out.get("refined"), title=f"Ours ({label}, {n_scenes} scenes)",
+                                           refined_name="CenterSnap-R (ICP, shape fit)" if fitted
                                            else "CenterSnap-R (ICP)")
+    refined_cd = out["reconstruction_refined"]["chamfer_per_category"] if "refined" in out else None
     table += "\n\n" + metrics.chamfer_table_markdown(
-        cd_cls, title=f"Ours ({cfg.name} {split}), direct",
-        extra={f"Ours ({cfg.name} {split}), refined": cd_ref_cls} if decoder is not None else None) + "\n"
+        out["reconstruction"]["chamfer_per_category"], title=f"Ours ({label}), direct",
+        extra={f"Ours ({label}), refined": refined_cd} if fitted else None) + "\n"
     (out_dir / "table.md").write_text(table)
     folder = out_dir.resolve()
-    out["outputs"] = {"folder": str(folder.relative_to(REPO_ROOT) if folder.is_relative_to(REPO_ROOT) else folder),
-                      "files": [f"ap_{name}.png" for name in curves] + ["table.md"]}
+    return {"folder": str(folder.relative_to(REPO_ROOT) if folder.is_relative_to(REPO_ROOT) else folder),
+            "files": [f"ap_{name}.png" for name in curves] + ["table.md"]}
+
+
+# ---- detections against the ground truth (notebooks 07-09) --------------------------------------------
+
+
+def match_detections(dets: list, scene: dict, max_dist_m: float = 0.1) -> list:
+    """Greedy matching of detections to a scene's category objects by 3D centre distance and class.
+
+    Returns ``[(det_index, gt_index, distance_m), ...]``; detections are taken in score order and each
+    ground-truth object is used once.
+    """
+    gt = [i for i, c in enumerate(scene["class_ids"]) if c > 0]
+    used, pairs = set(), []
+    for k, d in enumerate(dets):
+        best, best_d = None, max_dist_m
+        for i in gt:
+            if i in used or int(scene["class_ids"][i]) != d.class_id:
+                continue
+            dist = float(np.linalg.norm(d.t - scene["T_cam_obj"][i][:3, 3]))
+            if dist < best_d:
+                best, best_d = i, dist
+        if best is not None:
+            used.add(best)
+            pairs.append((k, best, best_d))
+    return pairs
+
+
+FAILURE_CAUSES = ("false peak on a distractor", "false peak elsewhere", "class confusion", "occluded or small",
+                  "no peak", "facing the wrong way")
+
+
+def failure_causes(dets: list, scene: dict, min_visible_pixels: int = 0, max_dist_m: float = 0.1) -> list:
+    """Why each error of one image happened: ``[(cause, detail, det_index, gt_index), ...]`` (notebook 08).
+
+    ``cause`` is one of :data:`FAILURE_CAUSES`. An unmatched detection (:func:`match_detections`) is a false
+    peak, "on a distractor" when a distractor's pixel lies under it (``det_index`` set, ``gt_index`` the
+    object under it or -1). A missed category object with at least ``min_visible_pixels`` visible pixels is a
+    "class confusion" when an unmatched detection of another class lies within ``max_dist_m``, "occluded or
+    small" when fewer than three times ``min_visible_pixels`` (at least 100) of its pixels are visible, else
+    "no peak". A matched camera, laptop or mug (not symmetric) turned more than 90 degrees about its up axis
+    is "facing the wrong way". ``detail`` is a short text for a figure title.
+    """
+    pairs = match_detections(dets, scene, max_dist_m)
+    matched_det, matched_gt = {k for k, _, _ in pairs}, {i for _, i, _ in pairs}
+    names, h, w = geometry.CLASS_NAMES, *np.asarray(scene["depth"]).shape
+    out = []
+    for k, d in enumerate(dets):
+        if k in matched_det:
+            continue
+        u, v = np.clip(np.round(d.pixel).astype(int), 0, [w - 1, h - 1])
+        owner = int(scene["instance_mask"][v, u]) - 1
+        on_distractor = owner >= 0 and int(scene["class_ids"][owner]) == 0
+        out.append(("false peak on a distractor" if on_distractor else "false peak elsewhere",
+                    f"a {d.class_name} on " + ("a distractor" if on_distractor else "the table" if owner < 0
+                                               else f"a {names[int(scene['class_ids'][owner])]}"), k, owner))
+    small = max(3 * int(min_visible_pixels), 100)
+    for i, c in enumerate(scene["class_ids"]):
+        if c <= 0 or i in matched_gt or scene["visible_pixels"][i] < min_visible_pixels:
+            continue
+        t = scene["T_cam_obj"][i][:3, 3]
+        near = [k for k, d in enumerate(dets) if k not in matched_det and np.linalg.norm(d.t - t) < max_dist_m]
+        if near:
+            out.append(("class confusion", f"a {names[int(c)]} named {dets[near[0]].class_name}", near[0], i))
+        elif scene["visible_pixels"][i] < small:
+            out.append(("occluded or small", f"a {names[int(c)]}, {int(scene['visible_pixels'][i])} px visible", -1, i))
+        else:
+            out.append(("no peak", f"a {names[int(c)]} missed", -1, i))
+    for k, i, _ in pairs:
+        c = int(scene["class_ids"][i])
+        if c in geometry.FACING_CLASS_IDS and not geometry.is_symmetric(c, bool(scene["handle_visible"][i])):
+            _, yaw = geometry.up_and_yaw_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3])
+            if abs(yaw) > 90:
+                out.append(("facing the wrong way", f"a {names[c]} turned {abs(yaw):.0f} deg", k, i))
     return out
 
 
-@register_section("centersnap", flat=True)
-def _centersnap_section(cfg: Config, split: str, progress: bool = True, out_dir=None) -> dict:
-    return evaluate_network(cfg, split, progress=progress, out_dir=out_dir)
+def quick_evaluation(predictor: "Predictor", scenes, min_visible_pixels: int | None = None, progress=True) -> dict:
+    """Detection recall/precision and mean rotation/translation errors of matched detections (notebook 07).
+
+    A ground-truth object counts when it is a category object with at least ``min_visible_pixels`` visible
+    pixels (default ``cfg.net.min_visible_pixels`` scaled to the image size). Rotation errors follow the NOCS
+    symmetry rule (bottle, bowl, can; mugs with an invisible handle).
+    """
+    n_gt = n_det = n_match = 0
+    rot, trans, scale = [], [], []
+    for scene in tqdm(scenes, desc="quick evaluation", disable=not progress, leave=False):
+        h, w = scene["depth"].shape
+        mv = min_pixels_at(predictor.cfg.net.min_visible_pixels if min_visible_pixels is None else min_visible_pixels, h, w)
+        dets = predictor(scene["rgb"], scene["depth"], scene["K"])
+        counted = [(i, c) for i, c in enumerate(scene["class_ids"]) if c > 0 and scene["visible_pixels"][i] >= mv]
+        n_gt += len(counted)
+        n_det += len(dets)
+        for k, i, dist in match_detections(dets, scene):
+            if scene["visible_pixels"][i] < mv:
+                continue
+            n_match += 1
+            sym = geometry.is_symmetric(int(scene["class_ids"][i]), bool(scene["handle_visible"][i]))
+            rot.append(geometry.rotation_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3], symmetric=sym))
+            trans.append(100 * dist)
+            scale.append(100 * abs(dets[k].s / scene["scales"][i] - 1))
+    return {"scenes": len(scenes), "objects": n_gt, "detections": n_det, "matched": n_match,
+            "recall": n_match / max(n_gt, 1), "precision": n_match / max(n_det, 1),
+            "rot_err_deg_mean": float(np.mean(rot)) if rot else float("nan"),
+            "rot_err_deg_median": float(np.median(rot)) if rot else float("nan"),
+            "trans_err_cm_mean": float(np.mean(trans)) if trans else float("nan"),
+            "scale_err_pct_mean": float(np.mean(scale)) if scale else float("nan")}
 
 
 # ---- command line (keep this section last) --------------------------------------------------------
@@ -338,8 +421,6 @@ def update_json(path, results: dict) -> dict:
 
 def _json_problem(path) -> str | None:
     """What keeps ``--json PATH`` from being updated (``None``: nothing), checked before any section runs."""
-    from .cli import output_file_problem
-
     problem = output_file_problem(path)
     if problem or not Path(path).exists():
         return problem
@@ -350,18 +431,25 @@ def _json_problem(path) -> str | None:
     return None if isinstance(data, dict) else f"{path} holds a JSON {type(data).__name__}, expected an object"
 
 
+SECTIONS = ("autoencoder", "centersnap")
+"""The evaluation's sections: the auto-encoder's Chamfer distance (under its name in the JSON) and the
+network's figures (:func:`evaluate_network`, whose keys go to the top level of the JSON)."""
+
+
+def _run_section(name: str, cfg: Config, split: str, out_dir=None) -> dict:
+    """One section's results as they go into the JSON file."""
+    if name == "autoencoder":
+        return {"autoencoder": evaluate_autoencoder(cfg, split)}
+    return evaluate_network(cfg, split, out_dir=out_dir)
+
+
 def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     """Run the selected evaluation sections of a preset and print (and optionally store) their results."""
-    import inspect
-
-    from .cli import output_dir_problem
-    from .config import PRESET_NAMES
-
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     parser.add_argument("--preset", default=None, choices=PRESET_NAMES,
                         help="tiny, course or paper (default: CSNAP_FAST decides)")
-    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
-    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="sections to run (default: all)")
+    parser.add_argument("--split", default="test", choices=SPLITS)
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, help="sections to run (default: all)")
     parser.add_argument("--json", type=Path, help="JSON file to create or update with the results (after each section)")
     parser.add_argument("--out", type=Path,
                         help="folder for the figures and tables (default: <data root>/results/<preset>_<split>)")
@@ -371,14 +459,11 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     if args.out is not None and output_dir_problem(args.out):
         parser.error(f"argument --out: {output_dir_problem(args.out)}")
     cfg = preset(args.preset)
-    names = args.only or sorted(SECTIONS)
-    _require_weights(cfg, tuple(dict.fromkeys(m for n in names for m in SECTION_WEIGHTS.get(n, ("ae", "net")))))
+    names = [n for n in SECTIONS if n in (args.only or SECTIONS)]
+    _require_weights(cfg, ("ae",) if names == ["autoencoder"] else weights.KINDS)
     results = {}
     for name in names:
-        fn = SECTIONS[name]
-        kwargs = {"out_dir": args.out} if args.out is not None and "out_dir" in inspect.signature(fn).parameters else {}
-        res = fn(cfg, args.split, **kwargs)
-        part = json_safe(res if name in FLAT_SECTIONS else {name: res})
+        part = json_safe(_run_section(name, cfg, args.split, args.out))
         results.update(part)
         print(json.dumps(part, indent=2), flush=True)
         if args.json:
@@ -388,8 +473,4 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
 
 
 if __name__ == "__main__":
-    import sys
-
-    from .cli import run_cli
-
     sys.exit(run_cli(main))

@@ -1,4 +1,4 @@
-"""Seeding, atomic writes and an environment report (notebook ``00``)."""
+"""Seeding, atomic writes and the CPU's capabilities (notebook ``00``)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import torch
 
 
 def seed_everything(seed: int = 0) -> np.random.Generator:
@@ -21,12 +22,7 @@ def seed_everything(seed: int = 0) -> np.random.Generator:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     random.seed(int(seed))
     np.random.seed(int(seed) % (2**32))
-    try:
-        import torch
-    except ImportError:  # torch is always installed by the course; keep utils importable without it
-        pass
-    else:
-        torch.manual_seed(int(seed))
+    torch.manual_seed(int(seed))
     return np.random.default_rng(int(seed))
 
 
@@ -77,27 +73,3 @@ def cpu_info() -> dict:
     flags = set(next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), []))
     return {"model": model, "amx_bf16": "amx_bf16" in flags, "avx512_bf16": "avx512_bf16" in flags,
             "avx2": "avx2" in flags, "cores": os.cpu_count()}
-
-
-def environment_report() -> dict:
-    """Versions, threads and capabilities of this machine, as a dictionary (notebook 00)."""
-    import torch
-
-    report = {
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "numpy": np.__version__,
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "cpu_count": os.cpu_count(),
-        "cuda_available": torch.cuda.is_available(),
-        "bf16_fast_path": cpu_has_bf16(),
-        "tcmalloc_preloaded": "tcmalloc" in os.environ.get("LD_PRELOAD", ""),
-    }
-    try:
-        from csnap_lib import render
-
-        report["headless_rendering"] = render.check_headless()
-    except Exception as exc:  # report any failure of the renderer, do not crash the report
-        report["headless_rendering"] = f"failed: {type(exc).__name__}: {exc}"
-    return report

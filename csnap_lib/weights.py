@@ -12,8 +12,9 @@ of the same preset and fingerprint comes first, then a trained one. ``CSNAP_WEIG
 weights you trained. A preset with no shipped weights (``tiny``) always uses trained ones.
 
 A checkpoint records the fingerprint and image size it was trained with; loading it under another
-configuration is an error that names both. ``python -m csnap_lib.weights ship`` (``make ship-weights``)
-replaces the shipped files and the manifest with the trained ones.
+configuration is an error that names both. ``python -m csnap_lib.weights ship`` replaces the shipped files
+and the manifest with the trained ones; ``--figures JSON`` records the test figures of an evaluation of them
+(``make ship-weights`` runs the three steps).
 """
 
 from __future__ import annotations
@@ -31,8 +32,11 @@ from pathlib import Path
 
 import torch
 
+from . import geometry
+from .cli import UserError
 from .config import Config, preset
 from .models.autoencoder import PointCloudAE, build_autoencoder
+from .models.centersnap import CenterSnap, prepare_model
 from .paths import REPO_ROOT, shipped_weights_dir, weights_dir
 from .utils import atomic_write, cpu_info
 
@@ -168,6 +172,18 @@ def missing_message(cfg: Config, kinds=KINDS) -> str | None:
     else:
         how = f"`python -m csnap_lib.train --preset {cfg.name}` (a GPU is advised)"
     return f"no {where} of the {what} for preset {cfg.name!r}; train them with {how}"
+
+
+def missing_kinds(cfg: Config, kinds=KINDS) -> list[str]:
+    """The kinds in ``kinds`` (``"ae"``, ``"net"``) for which :func:`find` finds no weights for ``cfg``."""
+    return [k for k in kinds if find(cfg, k) is None]
+
+
+def require(cfg: Config, kinds=KINDS, note: str = "") -> None:
+    """Raise ``cli.UserError`` (one line) when weights of ``kinds`` cannot be found (the shipped ones, else
+    yours); the message says what to run and how long it takes. Commands call it before they start."""
+    if missing_kinds(cfg, kinds):
+        raise UserError(f"no trained weights: {note}{missing_message(cfg, tuple(kinds))}")
 
 
 def describe(cfg: Config) -> str:
@@ -327,8 +343,6 @@ def load_autoencoder(path, cfg: Config | None = None) -> tuple[PointCloudAE, dic
 
 def save_network(path, model, cfg: Config, history: dict | None = None) -> Path:
     """Write the network's weights with its configuration and training history atomically (notebook 07)."""
-    from . import geometry
-
     state = (model.module if hasattr(model, "module") else model).state_dict()
     return save_checkpoint(path, {
         "kind": "centersnap", "model": {k: v.detach().cpu().contiguous() for k, v in state.items()},
@@ -343,8 +357,6 @@ def load_network(path, cfg: Config | None = None, device=None):
     With ``cfg`` the checkpoint's fingerprint and image size must be ``cfg``'s: weights of another preset
     (say ``tiny`` at 160x120 under ``course``) are an error that names both, never silently run.
     """
-    from .models.centersnap import CenterSnap, prepare_model
-
     payload = load_checkpoint(path)
     if payload.get("kind") != "centersnap":
         raise ValueError(f"{path} is not a CenterSnap network checkpoint (kind {payload.get('kind')!r}); "
@@ -458,15 +470,15 @@ def main(argv=None) -> int:
     sub.add_parser("verify", help="check every shipped file against MANIFEST.json")
     s = sub.add_parser("ship", help="replace the shipped weights of a preset with your trained ones")
     s.add_argument("--preset", default="course")
-    s.add_argument("--figures", type=Path, help="take the test figures from this evaluate --json file "
-                                                  "(default: evaluate the shipped files now)")
+    s.add_argument("--figures", type=Path, help="record the test figures of this `evaluate --json` file "
+                                                  "(default: ship without figures)")
     s.add_argument("--only", nargs="+", choices=KINDS, default=list(KINDS), help="models to ship (default: both)")
-    s.add_argument("--no-eval", action="store_true", help="ship the files without test figures (add them later "
-                                                            "with --figures)")
     s.add_argument("--trained-by", type=json.loads, default=None,
                    help='JSON overrides of the recorded provenance, e.g. \'{"net": {"commit": "abc1234"}}\'')
     args = parser.parse_args(argv)
     try:
+        if args.command == "ship" and args.figures is not None and set(args.only) != set(KINDS):
+            raise ValueError("--figures describe both models: ship both (leave out --only)")
         if args.command == "show":
             names = [args.preset] if args.preset else ["tiny", "course", "paper"]
             for name in names:
@@ -477,21 +489,14 @@ def main(argv=None) -> int:
                 print(f"ok  {entry['file']}  sha256 {entry['sha256'][:12]}...  {entry['size_bytes'] / 1e6:.1f} MB")
         else:
             cfg = preset(args.preset)
-            ship(cfg, trained_by=args.trained_by, kinds=tuple(args.only))
-            if args.no_eval or set(args.only) != set(KINDS):
-                print("shipped without figures; evaluate them and run `ship --figures JSON`")
-                return 0
-            if args.figures:
-                results = json.loads(args.figures.read_text())
-            else:
-                from .evaluate import evaluate_network  # the evaluation sits above this module
-
-                os.environ[CHOICE_ENV] = "shipped"
-                results = evaluate_network(cfg, "test")
-            manifest = ship(cfg, figures=headline_figures(results, cfg.name), trained_by=args.trained_by)
+            figures = headline_figures(json.loads(args.figures.read_text()), cfg.name) if args.figures else None
+            manifest = ship(cfg, figures=figures, trained_by=args.trained_by, kinds=tuple(args.only))
             for entry in manifest["files"]:
                 print(f"shipped {entry['file']} ({entry['size_bytes'] / 1e6:.1f} MB, sha256 {entry['sha256'][:12]}...)")
             print(f"wrote {manifest_path()}")
+            if figures is None:
+                print("shipped without test figures: evaluate the shipped files with `python -m csnap_lib.evaluate "
+                      f"--preset {cfg.name} --split test --json PATH`, then run `ship --figures PATH` again")
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import train
+from csnap_lib import train, weights
 from csnap_lib.config import preset
 from csnap_lib.losses import chamfer_distance
 from csnap_lib.models.autoencoder import (
@@ -145,8 +145,8 @@ def test_training_batch_is_a_random_subset_of_the_target():
 def test_checkpoint_round_trip(tmp_path):
     cfg = _small_cfg()
     model, hist = train.train_autoencoder(cfg, points=synthetic_clouds(256), checkpoint_every=0, progress=False)
-    path = train.save_autoencoder(tmp_path / "ae.pt", model, cfg, hist)
-    loaded, hist2 = train.load_autoencoder(path, cfg)
+    path = weights.save_autoencoder(tmp_path / "ae.pt", model, cfg, hist)
+    loaded, hist2 = weights.load_autoencoder(path, cfg)
     x = torch.as_tensor(synthetic_clouds(256, seed=3))
     with torch.no_grad():
         torch.testing.assert_close(loaded(x), model(x))
@@ -157,22 +157,22 @@ def test_checkpoint_round_trip(tmp_path):
 def test_mismatched_checkpoint_gives_a_clear_error(tmp_path):
     cfg = _small_cfg(n_out_points=128)
     model = build_autoencoder(cfg.ae)
-    path = train.save_autoencoder(tmp_path / "ae.pt", model, cfg)
+    path = weights.save_autoencoder(tmp_path / "ae.pt", model, cfg)
     with pytest.raises(ValueError, match="n_out_points is 128 in the checkpoint but 256"):
-        train.load_autoencoder(path, _small_cfg(n_out_points=256))
-    official = train.save_autoencoder(tmp_path / "official.pt", PointCloudAE(128, 128, batch_norm=False), cfg)
+        weights.load_autoencoder(path, _small_cfg(n_out_points=256))
+    official = weights.save_autoencoder(tmp_path / "official.pt", PointCloudAE(128, 128, batch_norm=False), cfg)
     with pytest.raises(ValueError, match="batch_norm is False in the checkpoint but True"):
-        train.load_autoencoder(official, cfg)
+        weights.load_autoencoder(official, cfg)
     other = PointCloudAE(latent_dim=64, n_out_points=128)
     with pytest.raises(ValueError, match=r"shape mismatch encoder\.fc\.weight"):
-        train.load_state_checked(other, model.state_dict())
+        weights.load_state_checked(other, model.state_dict())
     state = model.state_dict()
     state.pop("decoder.net.0.bias")
     with pytest.raises(ValueError, match="missing from the checkpoint"):
-        train.load_state_checked(build_autoencoder(cfg.ae), state)
+        weights.load_state_checked(build_autoencoder(cfg.ae), state)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="could not read"):
-        train.load_autoencoder(tmp_path / "junk.pt")
+        weights.load_autoencoder(tmp_path / "junk.pt")
 
 
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
@@ -191,7 +191,7 @@ def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     with pytest.raises(Interrupt):
         train.train_autoencoder(cfg, points=pts, checkpoint_path=ck, checkpoint_every=2, progress=False,
                                 callback=stop_at_5)
-    assert ck.exists() and int(train.load_checkpoint(ck)["step"]) == 4
+    assert ck.exists() and int(weights.load_checkpoint(ck)["step"]) == 4
     model, hist = train.train_autoencoder(cfg, points=pts, checkpoint_path=ck, checkpoint_every=2,
                                           progress=False)
     assert len(hist["loss"]) == 6
@@ -210,7 +210,7 @@ def test_train_or_load_caches_and_latent_codes_are_deterministic(tmp_data_root, 
     def no_training(*args, **kwargs):
         raise AssertionError("cached weights should have been loaded")
 
-    monkeypatch.setattr(train, "train_autoencoder", no_training)
+    monkeypatch.setattr(train.autoencoder, "train_autoencoder", no_training)
     again = train.train_or_load(cfg, "ae", progress=False)
     for a, b in zip(again.state_dict().values(), model.state_dict().values()):
         assert torch.equal(a, b)

@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from csnap_lib import __main__ as csnap_main
-from csnap_lib import cli, dataset, evaluate, paths, train
+from csnap_lib import cli, dataset, evaluate, paths, weights
 from csnap_lib.config import preset
+from csnap_lib.train import cli as train_cli
 
 SAMPLE = paths.sample_dir() / "course_test_00000.npz"
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,7 +70,7 @@ def test_generate_into_an_existing_file_is_a_usage_error(tmp_path, capsys, tmp_d
 @pytest.mark.parametrize("argv, word", [(["--epochs", "0"], "--epochs"), (["--max-steps", "-1"], "--max-steps"),
                                         (["--threads", "0"], "--threads"), (["--quick-eval", "-2"], "--quick-eval")])
 def test_train_arguments_are_checked_before_any_work(argv, word, capsys, tmp_data_root):
-    status, _, err = _run(train.main, ["--preset", "tiny", *argv], capsys)
+    status, _, err = _run(train_cli.main, ["--preset", "tiny", *argv], capsys)
     assert status == 2 and _one_line_error(err, word)
     assert not tmp_data_root.exists()  # no untrained network saved as the cached weights
 
@@ -120,10 +121,10 @@ def test_demo_without_weights_is_one_line(tmp_path, capsys, tmp_data_root):
 
 def test_weights_missing_names_the_missing_files(tmp_data_root):
     cfg = preset("tiny")
-    assert cli._weights_missing(cfg) == ["ae", "net"]
-    assert cli._weights_missing(cfg, ("ae",)) == ["ae"]
+    assert weights.missing_kinds(cfg) == ["ae", "net"]
+    assert weights.missing_kinds(cfg, ("ae",)) == ["ae"]
     with pytest.raises(cli.UserError, match="python -m csnap_lib.train --preset tiny"):
-        cli.require_weights(cfg)
+        weights.require(cfg)
 
 
 @pytest.mark.parametrize("only", [["autoencoder"], ["centersnap"], []])
@@ -135,29 +136,26 @@ def test_evaluate_without_weights_stops_before_any_section_and_trains_nothing(on
 
 
 def test_evaluate_writes_each_section_to_json_as_it_completes(tmp_path, capsys, monkeypatch):
-    def first(cfg, split, progress=True):
-        return {"value": 1}
-
-    def second(cfg, split, progress=True):
+    def second(cfg, split, out_dir=None):
         raise cli.UserError("the second section failed")
 
-    for name, fn in (("a_first", first), ("b_second", second)):
-        monkeypatch.setitem(evaluate.SECTIONS, name, fn)
-        monkeypatch.setitem(evaluate.SECTION_WEIGHTS, name, ())
+    monkeypatch.setattr(evaluate, "_require_weights", lambda *a, **k: None)
+    monkeypatch.setattr(evaluate, "evaluate_autoencoder", lambda cfg, split: {"value": 1})
+    monkeypatch.setattr(evaluate, "evaluate_network", second)
     path = tmp_path / "r.json"
-    status, _, err = _run(evaluate.main, ["--preset", "tiny", "--only", "a_first", "b_second", "--json", str(path)],
-                          capsys)
+    status, _, err = _run(evaluate.main, ["--preset", "tiny", "--only", "autoencoder", "centersnap", "--json",
+                                          str(path)], capsys)
     assert status == 2 and _one_line_error(err, "the second section failed")
-    assert json.loads(path.read_text()) == {"a_first": {"value": 1}}
+    assert json.loads(path.read_text()) == {"autoencoder": {"value": 1}}
 
 
 @pytest.mark.parametrize("content, words", [("[1, 2]", ["JSON list"]), ("{oops", ["not valid JSON"])])
 def test_evaluate_checks_the_json_file_before_any_section(content, words, tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(evaluate.SECTIONS, "a_first", lambda *a, **k: pytest.fail("a section ran"))
-    monkeypatch.setitem(evaluate.SECTION_WEIGHTS, "a_first", ())
+    monkeypatch.setattr(evaluate, "_require_weights", lambda *a, **k: None)
+    monkeypatch.setattr(evaluate, "evaluate_autoencoder", lambda *a, **k: pytest.fail("a section ran"))
     path = tmp_path / "r.json"
     path.write_text(content)
-    status, _, err = _run(evaluate.main, ["--preset", "tiny", "--only", "a_first", "--json", str(path)], capsys)
+    status, _, err = _run(evaluate.main, ["--preset", "tiny", "--only", "autoencoder", "--json", str(path)], capsys)
     assert status == 2 and _one_line_error(err, "--json", *words)
 
 

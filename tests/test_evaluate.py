@@ -79,7 +79,7 @@ def test_nocs_result_visibility_filter_and_empty_predictions(samples):
 def test_ground_truth_as_predictions_scores_100(samples, mode):
     results = [evaluate.nocs_result(s, gt_detections(s)) for s in samples]
     summary = metrics.evaluate_results(results, iou_mode=mode, progress=False)
-    assert {k: summary[k] for k in evaluate.NOCS_KEYS} == pytest.approx(dict.fromkeys(evaluate.NOCS_KEYS, 100.0))
+    assert {k: summary[k] for k in metrics.SUMMARY_KEYS} == pytest.approx(dict.fromkeys(metrics.SUMMARY_KEYS, 100.0))
     present = {geometry.CLASS_NAMES[c] for s in samples for c in s["class_ids"] if c > 0}
     for name, row in summary["per_class"].items():
         assert all(math.isnan(v) for v in row.values()) if name not in present else min(row.values()) == 100.0
@@ -119,8 +119,8 @@ def test_evaluate_network_with_a_perfect_predictor(tmp_path):
                                     predictor=GroundTruthPredictor(scenes, min_pixels_at(CFG.net.min_visible_pixels, h, w)))
     assert {"direct", "refined", "direct_exact_iou", "reconstruction", "timing", "outputs"} <= set(out)
     for name in ("direct", "direct_exact_iou"):
-        assert [out[name][k] for k in evaluate.NOCS_KEYS] == [100.0] * 9
-    for k in evaluate.NOCS_KEYS:  # ICP from the true pose with the true shape stays close to it
+        assert [out[name][k] for k in metrics.SUMMARY_KEYS] == [100.0] * 9
+    for k in metrics.SUMMARY_KEYS:  # ICP from the true pose with the true shape stays close to it
         assert 0.0 <= out["refined"][k] <= 100.0
     assert out["refined"]["iou25"] == 100.0 and out["refined"]["10deg10cm"] == 100.0
     rec = out["reconstruction"]
@@ -146,7 +146,7 @@ def test_evaluate_network_without_refinement(tmp_path):
                                     predictor=GroundTruthPredictor(scenes, min_pixels_at(CFG.net.min_visible_pixels, h, w)))
     assert {"direct", "direct_exact_iou", "reconstruction", "timing"} <= set(out)
     assert not {"refined", "reconstruction_refined"} & set(out) and "refine_ms_per_object" not in out["timing"]
-    assert [out["direct"][k] for k in evaluate.NOCS_KEYS] == [100.0] * 9
+    assert [out["direct"][k] for k in metrics.SUMMARY_KEYS] == [100.0] * 9
     assert out["outputs"]["files"] == ["ap_direct.png", "table.md"] and not (tmp_path / "ap_refined.png").exists()
     assert "CenterSnap-R" not in (tmp_path / "table.md").read_text().split("| Ours")[1]
 
@@ -191,9 +191,9 @@ def test_cli_writes_the_centersnap_sections(tmp_path):
     data = json.loads(path.read_text())
     assert data["autoencoder"] == {"chamfer_mean": 0.5}  # the other section survives the update
     for name in ("direct", "refined", "direct_exact_iou"):
-        assert set(evaluate.NOCS_KEYS) <= set(data[name])
+        assert set(metrics.SUMMARY_KEYS) <= set(data[name])
         assert set(data[name]["per_class"]) == set(geometry.CATEGORY_NAMES)
-        for k in evaluate.NOCS_KEYS:
+        for k in metrics.SUMMARY_KEYS:
             assert data[name][k] is None or 0.0 <= data[name][k] <= 100.0
     assert {"chamfer_mean", "chamfer_per_category", "matched_objects"} <= set(data["reconstruction"])
     fitted = data["reconstruction_refined"]  # the tiny model's predictor has the auto-encoder: shapes are fitted

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import train
+from csnap_lib import facing, train, weights
 from csnap_lib.config import preset
 
 # a small variant of the tiny preset: 8 training scenes, 4 validation scenes
@@ -40,7 +40,7 @@ def test_training_lowers_every_loss_term(data_root, tmp_path):
         first, last = hist[k][0], min(hist[k][-3:])
         assert last < first, f"{k} did not fall: {first:.4f} -> {last:.4f}"
     assert (tmp_path / "w.pt").exists() and not (tmp_path / "ck.pt").exists()
-    model, payload = train.load_network(tmp_path / "w.pt")
+    model, payload = weights.load_network(tmp_path / "w.pt")
     assert payload["image_size"] == [120, 160]
 
 
@@ -51,7 +51,7 @@ def test_resume_continues_with_identical_state(data_root, tmp_path):
     # interrupted after one epoch, then resumed
     train.train_network(cfg, checkpoint_path=tmp_path / "b.ck", weights_path=tmp_path / "b.pt",
                         stop_after_epochs=1, progress=False)
-    ck = train.load_checkpoint(tmp_path / "b.ck")
+    ck = weights.load_checkpoint(tmp_path / "b.ck")
     assert ck["state"]["epoch"] == 1 and ck["state"]["step"] == 2
     resumed, hist_resumed = train.train_network(cfg, checkpoint_path=tmp_path / "b.ck",
                                                 weights_path=tmp_path / "b.pt", progress=False)
@@ -64,7 +64,7 @@ def test_resume_continues_with_identical_state(data_root, tmp_path):
 def test_max_val_scenes_validates_on_a_subset(data_root, tmp_path, monkeypatch):
     seen = []
     real = train.validate
-    monkeypatch.setattr(train, "validate", lambda model, loader, *a, **k: seen.append(len(loader.dataset))
+    monkeypatch.setattr(train.network, "validate", lambda model, loader, *a, **k: seen.append(len(loader.dataset))
                         or real(model, loader, *a, **k))
     cfg = SMALL.replace(net={"epochs": 1})
     train.train_network(cfg, checkpoint_path=tmp_path / "v.ck", weights_path=tmp_path / "v.pt", progress=False,
@@ -84,7 +84,7 @@ def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
         train.train_network(cfg.replace(net={"lr": 5e-4}), checkpoint_path=tmp_path / "c.ck",
                             weights_path=tmp_path / "c2.pt", progress=False)
     with pytest.raises(ValueError, match="not a CenterSnap network"):
-        train.load_network(train.ae_weights_path(preset("tiny")))
+        weights.load_network(train.ae_weights_path(preset("tiny")))
 
 
 def test_a_share_of_the_samples_keeps_the_clean_input_depth(data_root):
@@ -147,14 +147,14 @@ def test_data_parallel_ranks_stay_in_sync(data_root, tmp_path):
 
 
 def test_quick_pose_figures_score_the_facing_bins_at_the_true_centres():
-    from csnap_lib import losses, targets
+    from csnap_lib import targets
 
     cfg = preset("course")
     rng = np.random.default_rng(3)
     scene = targets.toy_scene(rng, 320, 240)  # one object of each category
     batch = targets.stack_targets([targets.build_targets(scene, targets.random_codes(scene["shape_ids"], rng), cfg)])
     angle = torch.nan_to_num(batch["facing"])  # (1, h, w)
-    right = torch.log(losses.facing_soft_labels(angle, cfg.net.facing_bins)).permute(0, 3, 1, 2)  # (1, 24, h, w)
+    right = torch.log(facing.soft_labels(angle, cfg.net.facing_bins)).permute(0, 3, 1, 2)  # (1, 24, h, w)
     out = {"heatmap": batch["heatmap"], "params": batch["params"], "facing": right}
     fig = train.quick_pose_figures(out, batch, cfg)
     assert fig["n"] >= 6 and fig["found"] == fig["n"] and fig["rot_deg"] < 0.05 * fig["n"]  # float32 rounding
