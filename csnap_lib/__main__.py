@@ -9,23 +9,27 @@ reconstructed point clouds from two viewpoints. Needs cached weights: ``make wei
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
+
+from .cli import UserError, figure_suffixes, output_file_problem, run_cli, unit_float
+from .config import preset
 
 
 def demo(scene_path, out, preset_name: str | None = None, threshold: float | None = None) -> list:
     """Predict on one scene file, save the figure to ``out`` and return the detections."""
+    # Local imports: the Agg backend must be chosen before pyplot (and the viz modules, which import it) is
+    # imported, and the dispatcher loads torch and the renderer only for the command that runs.
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from csnap_lib import dataset, inference
-    from csnap_lib.cli import UserError, figure_suffixes, output_file_problem, require_weights
-    from csnap_lib.config import preset
-    from csnap_lib.viz import images as vimg
-    from csnap_lib.viz import maps as vmaps
-    from csnap_lib.viz import scene3d
+    from . import dataset, inference, weights
+    from .viz import images as vimg
+    from .viz import maps as vmaps
+    from .viz import scene3d
 
     problem = output_file_problem(out, figure_suffixes())
     if problem:
@@ -37,7 +41,7 @@ def demo(scene_path, out, preset_name: str | None = None, threshold: float | Non
     if preset_name is None:  # the preset whose resolution matches the scene, else the default one
         preset_name = next((n for n in ("course", "tiny", "paper") if preset(n).image_size == (h, w)), None)
     cfg = preset(preset_name)
-    require_weights(cfg)
+    weights.require(cfg)
     predictor = inference.Predictor.from_cache(cfg, threshold=threshold)
     dets = predictor(scene["rgb"], scene["depth"], scene["K"])
     maps = predictor.maps(*inference.check_rgbd(scene["rgb"], scene["depth"], scene["K"])[:2]) \
@@ -61,8 +65,6 @@ def demo(scene_path, out, preset_name: str | None = None, threshold: float | Non
 
 def demo_main(argv=None, prog: str = "python -m csnap_lib demo") -> int:
     """``demo SCENE.npz [--out PATH] [--preset NAME] [--threshold T]``: predict and save the figure."""
-    from csnap_lib.cli import figure_suffixes, output_file_problem, unit_float
-
     d = argparse.ArgumentParser(prog=prog, description="predict on one scene file and save a figure")
     d.add_argument("scene", type=Path, help="a scene .npz (e.g. data_small/sample/course_test_00000.npz)")
     d.add_argument("--out", type=Path, default=Path("result.png"), help="output image (default result.png)")
@@ -81,15 +83,13 @@ def demo_main(argv=None, prog: str = "python -m csnap_lib demo") -> int:
 
 def _run(module: str, argv, prog: str, first=()):
     """``csnap_lib.<module>.main([*first, *argv], prog=prog)``, imported only when the command runs."""
-    import importlib
-
     return importlib.import_module(f"csnap_lib.{module}").main([*first, *argv], prog=prog)
 
 
 COMMANDS = {
     "demo": ("predict on one scene file and save a figure", demo_main),
     "generate": ("generate (or resume) a split of scenes", lambda a, p: _run("dataset", a, p.rsplit(" ", 1)[0], ["generate"])),
-    "train": ("train and cache the models of a preset", lambda a, p: _run("train", a, p)),
+    "train": ("train and cache the models of a preset", lambda a, p: _run("train.cli", a, p)),
     "evaluate": ("evaluate trained models on held-out data", lambda a, p: _run("evaluate", a, p)),
     "bench": ("time the main pieces", lambda a, p: _run("bench", a, p)),
 }
@@ -113,12 +113,8 @@ def main(argv=None, prog: str = "python -m csnap_lib") -> int:
 
 def cli() -> int:
     """The ``csnap`` console script."""
-    from csnap_lib.cli import run_cli
-
     return run_cli(lambda argv: main(argv, prog="csnap"))
 
 
 if __name__ == "__main__":
-    from csnap_lib.cli import run_cli
-
     sys.exit(run_cli(main))

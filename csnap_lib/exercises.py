@@ -21,11 +21,16 @@ copies: nbgrader's ``ClearSolutions`` replaces each solution block with a stub t
 
 from __future__ import annotations
 
+import argparse
+import copy
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
+
+from .cli import output_dir_problem, run_cli
+from .paths import REPO_ROOT
 
 BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
 STUB = 'raise NotImplementedError("exercise {label}: write your code here")'
@@ -116,9 +121,7 @@ def student_copy(nb):
     The stripping is nbgrader's ``ClearSolutions`` preprocessor, run cell by cell so that each stub names its
     exercise (the cell's ``csnap_exercise`` metadata, else its position).
     """
-    import copy
-
-    from nbgrader.preprocessors import ClearSolutions
+    from nbgrader.preprocessors import ClearSolutions  # nbgrader: the optional `teaching` extra
 
     nb = copy.deepcopy(nb)
     for n, i in enumerate(_solution_cells(nb), start=1):
@@ -135,6 +138,8 @@ def student_copy(nb):
 
 def write_student_copies(notebooks, out_dir) -> list[Path]:
     """Write :func:`student_copy` of each notebook path into ``out_dir`` (same file names); returns the paths."""
+    # local: nbformat (the `course` extra) takes seconds to import (its jsonschema format checkers), and every
+    # notebook imports this module for check(); only the student copies need it
     import nbformat
 
     out_dir = Path(out_dir)
@@ -153,11 +158,6 @@ def write_student_copies(notebooks, out_dir) -> list[Path]:
 
 def main(argv=None) -> int:
     """``python -m csnap_lib.exercises student [--out DIR]``: the student copies of ``notebooks/NN_*.ipynb``."""
-    import argparse
-
-    from csnap_lib.cli import output_dir_problem
-    from csnap_lib.paths import REPO_ROOT
-
     parser = argparse.ArgumentParser(prog="python -m csnap_lib.exercises", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     st = sub.add_parser("student", help="write the student copies (solutions replaced by stubs)")
@@ -173,6 +173,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from csnap_lib.cli import run_cli
-
     sys.exit(run_cli(main))

@@ -26,6 +26,9 @@ from dataclasses import dataclass, field
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # must happen before OpenGL is imported anywhere
 
 import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from . import geometry  # noqa: E402
 
 
 def _fix_numpy2() -> None:
@@ -248,10 +251,6 @@ def render(items, K, width: int, height: int, lights=None, **kwargs) -> RenderRe
 
 def check_headless() -> str:
     """Render a 32x24 box and return "ok" when depth and labels come back (used by the environment report)."""
-    import trimesh
-
-    from csnap_lib import geometry
-
     K = geometry.intrinsics(32, 24)
     box = trimesh.creation.box((0.2, 0.2, 0.2))
     out = render([RenderItem(box, geometry.make_pose(np.eye(3), [0, 0, 1.0]))], K, 32, 24)

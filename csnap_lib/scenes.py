@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from csnap_lib import geometry, shapes
+from . import geometry, shapes
 
 # Largest metric dimension of each category in metres (the range instances are scaled to).
 # Sources: everyday objects -- a mug 8-12 cm, a laptop 25-40 cm wide, a bottle 16-30 cm tall.

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..losses import check_cloud
+
 __all__ = [
     "max_pool_linear", "PointNetEncoder", "PointDecoder", "PointCloudAE", "build_autoencoder", "check_points",
     "encode_bank", "decode_codes", "reconstruct",
@@ -36,8 +38,6 @@ __all__ = [
 
 def check_points(points: torch.Tensor, name: str = "points") -> torch.Tensor:
     """Check that ``points`` is a float tensor ``(B, N, 3)`` with N >= 1 and finite values (notebook 04)."""
-    from csnap_lib.losses import check_cloud
-
     return check_cloud(points, name, finite=True)
 
 

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import matplotlib.pyplot as plt
+from matplotlib.patches import FancyBboxPatch
+
 STAGE_COLORS = {
     "input": "#dbe9f6",
     "network": "#fde2c8",
@@ -35,8 +38,6 @@ def draw_pipeline(ax, stages, y: float = 0.4, box_w: float = 0.15, box_h: float 
 
     Coordinates are in axes units (0..1). Returns the box centres ``[(x, y), ...]`` (notebook 00).
     """
-    from matplotlib.patches import FancyBboxPatch
-
     centres = []
     for i, st in enumerate(stages):
         if st.kind not in STAGE_COLORS:
@@ -75,8 +76,6 @@ SINGLE_SHOT = (
 
 def pipeline_comparison_figure(figsize=(10.0, 3.6)):
     """The two pipelines of the paper's Fig. 1 as block diagrams, one above the other (notebook 00)."""
-    import matplotlib.pyplot as plt
-
     fig, (top, bottom) = plt.subplots(2, 1, figsize=figsize)
     draw_pipeline(top, MULTI_STAGE)
     top.set_title("(1) multi-stage: detect, crop, then regress each object (cost grows with K)",

@@ -11,7 +11,11 @@ the plot is "up" in the image. Axis labels say which camera axis each plot axis 
 
 from __future__ import annotations
 
+import matplotlib.patches as mpatches
+import matplotlib.pyplot as plt
 import numpy as np
+
+from ..geometry import BOX_EDGES, project
 
 AXIS_COLORS = ("tab:red", "tab:green", "tab:blue")  # x, y, z (the usual RGB = XYZ convention)
 # (elevation, azimuth) in degrees of two 3D viewpoints
@@ -107,8 +111,6 @@ def plot_point_cloud_views(points, colors=None, views=DEFAULT_VIEWS, K=None, ima
     ``frames``: ``(T_cam_frame, label, length)`` tuples drawn with :func:`draw_axes_3d`. At most
     ``max_points`` points are drawn (an even stride through the cloud, so the figure is deterministic).
     """
-    import matplotlib.pyplot as plt
-
     p = _points(points)
     if colors is not None:
         colors = np.asarray(colors)
@@ -140,8 +142,6 @@ def plot_point_cloud_views(points, colors=None, views=DEFAULT_VIEWS, K=None, ima
 
 def show_depth(ax, depth, title: str = "depth (m)", cmap: str = "viridis", colorbar: bool = True):
     """Show a metric depth image (H, W) with a colourbar in metres; missing depth (0) is drawn white."""
-    import matplotlib.pyplot as plt
-
     d = np.asarray(depth, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"show_depth: expected depth of shape (H, W), got {d.shape}")
@@ -160,8 +160,6 @@ def show_depth(ax, depth, title: str = "depth (m)", cmap: str = "viridis", color
 
 def label_image_to_rgb(labels) -> np.ndarray:
     """Colour an integer label image (H, W): 0 black, label i a fixed colour from matplotlib's tab10."""
-    import matplotlib.pyplot as plt
-
     lab = np.asarray(labels)
     if lab.ndim != 2 or not np.issubdtype(lab.dtype, np.integer):
         raise ValueError(f"label_image_to_rgb: expected an integer (H, W) image, got {lab.dtype} {lab.shape}")
@@ -173,9 +171,6 @@ def label_image_to_rgb(labels) -> np.ndarray:
 
 def show_labels(ax, labels, names=None, title: str = "labels"):
     """Show a label image with a small legend (``names[i]`` for label i + 1, optional)."""
-    import matplotlib.patches as mpatches
-    import matplotlib.pyplot as plt
-
     ax.imshow(label_image_to_rgb(labels), interpolation="nearest")
     ax.set_title(title, fontsize=10)
     ax.set_axis_off()
@@ -187,8 +182,6 @@ def show_labels(ax, labels, names=None, title: str = "labels"):
 
 def show_rgbd(rgb, depth, labels=None, names=None, figsize=None, titles=("rgb", "depth (m)", "labels")):
     """A row of panels: colour, depth with a colourbar and (optionally) labels (notebook 01). Returns the figure."""
-    import matplotlib.pyplot as plt
-
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"show_rgbd: expected rgb of shape (H, W, 3), got {rgb.shape}")
@@ -206,8 +199,6 @@ def show_rgbd(rgb, depth, labels=None, names=None, figsize=None, titles=("rgb", 
 
 def draw_box_2d(ax, uv, edges=None, color: str = "yellow", lw: float = 1.5):
     """Draw a projected 3D box: ``uv`` (8, 2) pixel corners in :func:`csnap_lib.geometry.box_corners` order."""
-    from csnap_lib.geometry import BOX_EDGES
-
     uv = np.asarray(uv, dtype=np.float64)
     if uv.shape != (8, 2):
         raise ValueError(f"draw_box_2d: expected 8 projected corners (8, 2), got {uv.shape}")
@@ -222,8 +213,6 @@ def draw_axes_2d(ax, K, T_cam_frame, length: float = 0.1, lw: float = 2.5):
 
     As in :func:`draw_axes_3d`, a similarity pose scales the axes by its ``s``.
     """
-    from csnap_lib.geometry import project
-
     T = np.asarray(T_cam_frame, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"draw_axes_2d: T_cam_frame must be 4x4, got {T.shape}")

@@ -6,11 +6,13 @@ and the reconstructed point clouds from a second viewpoint (``scene3d.plot_recon
 
 from __future__ import annotations
 
+import ipywidgets as widgets
+import matplotlib.pyplot as plt
 import numpy as np
 
-from csnap_lib import dataset, inference, refine
-from csnap_lib.viz import images as vimg
-from csnap_lib.viz import scene3d
+from .. import dataset, inference, refine
+from . import images as vimg
+from . import scene3d
 
 SECOND_VIEW = scene3d.VIEWS[1]  # (elevation, azimuth): from above and to the side, unlike the camera
 
@@ -38,8 +40,6 @@ def plot_gallery(rows, cell: float = 2.3, dpi: int = 60, titles=None):
 
     ``rows`` is a list of ``(scene dict, list of inference.Detection)``; ``titles`` an optional label per row.
     Returns the figure (at ``dpi``, which keeps the notebook small)."""
-    import matplotlib.pyplot as plt
-
     rows = list(rows)
     if not rows:
         raise ValueError("plot_gallery: got no rows")
@@ -100,8 +100,6 @@ class DetectionExplorer:
 
     def figure(self, index: int, threshold: float, mode: str = "direct"):
         """Two panels: the boxes over the RGB (ground truth dashed), and the clouds from a second viewpoint."""
-        import matplotlib.pyplot as plt
-
         sc, dets = self.scene(index), self.detections(index, threshold, mode)
         fig = plt.figure(figsize=(9, 3.4), dpi=self.dpi)
         ax = fig.add_subplot(1, 2, 1)
@@ -114,9 +112,6 @@ class DetectionExplorer:
     def widget(self, index: int = 0, threshold: float | None = None, mode: str = "direct"):
         """Sliders for the scene and the threshold and buttons for the pose (``continuous_update=False``), with
         an output area that redraws :meth:`figure` after a change. Returns an ``ipywidgets.VBox``."""
-        import ipywidgets as widgets
-        import matplotlib.pyplot as plt
-
         thr = self.predictor.threshold if threshold is None else float(threshold)
         style = {"description_width": "initial"}
         s_scene = widgets.IntSlider(value=index, min=0, max=len(self.files) - 1, description="scene index",

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
-from csnap_lib import geometry
+from .. import geometry
 
 MISSING_DEPTH_COLOR = "black"  # every depth figure draws missing depth (0) in this colour
 CLASS_COLORS = {0: "#9e9e9e", 1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c", 4: "#d62728", 5: "#9467bd", 6: "#8c564b"}
@@ -13,8 +15,6 @@ CLASS_COLORS = {0: "#9e9e9e", 1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c", 4: "#d62
 def depth_to_rgb(depth, vmin=None, vmax=None, cmap="viridis") -> np.ndarray:
     """Colour-map a metric depth image (H, W) in metres to uint8 RGB (H, W, 3); missing depth (0) gets
     :data:`MISSING_DEPTH_COLOR` (notebooks 01, 03)."""
-    import matplotlib
-
     d = np.asarray(depth, dtype=np.float32)
     valid = d > 0
     lo = float(np.min(d[valid])) if vmin is None and valid.any() else (vmin or 0.0)
@@ -35,8 +35,6 @@ def mask_to_rgb(instance_mask, seed: int = 3) -> np.ndarray:
 
 def show_rgbd(scene: dict, axes=None, title: str | None = None):
     """Three panels: colour, depth (metres, colour bar) and instance mask of a scene dict. Returns the figure."""
-    import matplotlib.pyplot as plt
-
     if axes is None:
         fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
     else:
@@ -90,8 +88,6 @@ def draw_box(ax, T_cam_obj, scale: float, size, K, color="lime", lw: float = 1.5
 
 def draw_ground_truth(scene: dict, ax=None, classes: bool = True, axes_len: float | None = 0.5):
     """The colour image with every object's projected 3D box and axes (notebook 03). Returns the axes."""
-    import matplotlib.pyplot as plt
-
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 4.5))
     ax.imshow(scene["rgb"])
@@ -109,8 +105,6 @@ def draw_ground_truth(scene: dict, ax=None, classes: bool = True, axes_len: floa
 
 def image_grid(images, titles=None, cols: int = 4, size: float = 3.0):
     """A grid of images (H, W, 3) with optional titles. Returns the figure."""
-    import matplotlib.pyplot as plt
-
     n = len(images)
     rows = max(1, int(np.ceil(n / cols)))
     fig, axes = plt.subplots(rows, cols, figsize=(cols * size, rows * size * 0.78), squeeze=False)
@@ -128,8 +122,6 @@ def draw_predictions(rgb, detections, K, scene: dict | None = None, ax=None, tit
                      axes_len: float | None = 0.5):
     """Predicted 3D boxes and axes (solid, class colours) over the image, with the ground truth (dashed white)
     when ``scene`` is given (notebook 08). ``detections`` are ``inference.Detection`` records."""
-    import matplotlib.pyplot as plt
-
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 4.5))
     ax.imshow(rgb)

@@ -11,7 +11,10 @@ Point clouds are drawn with ``viz.shapes3d`` (canonical y up, shown as matplotli
 
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
 import numpy as np
+from IPython.display import display
+from sklearn.manifold import TSNE
 
 from ..geometry import CLASS_NAMES
 from .shapes3d import CATEGORY_COLORS, new_axes, plot_points
@@ -32,8 +35,6 @@ def plot_loss_curve(losses, ax=None, floor: float | None = None, smooth: int = 2
 
     Call it again with the same ``ax`` (and another ``color``) to add a second curve.
     """
-    import matplotlib.pyplot as plt
-
     losses = np.asarray(losses, dtype=np.float64)
     if ax is None:
         _, ax = plt.subplots(figsize=(6.0, 3.2))
@@ -64,9 +65,6 @@ class LiveLossPlot:
 
     def __init__(self, total_steps: int, every: int = 10, floor: float | None = None, title: str | None = None,
                  labels=("training Chamfer distance",)):
-        import matplotlib.pyplot as plt
-        from IPython.display import display
-
         self.total, self.every, self.floor, self.title = int(total_steps), max(1, int(every)), floor, title
         self.labels = tuple(labels)
         self.losses: list[list[float]] = [[] for _ in self.labels]
@@ -105,8 +103,6 @@ def plot_reconstructions(inputs, recons, titles=None, class_ids=None, cell: floa
     ``inputs`` and ``recons`` are sequences of ``(N, 3)`` canonical clouds (their point counts may
     differ); ``class_ids`` colours each column by category.
     """
-    import matplotlib.pyplot as plt
-
     k = len(inputs)
     if len(recons) != k:
         raise ValueError(f"plot_reconstructions: {k} inputs but {len(recons)} reconstructions")
@@ -127,8 +123,6 @@ def plot_reconstructions(inputs, recons, titles=None, class_ids=None, cell: floa
 
 def plot_chamfer_vs_floor(chamfer: dict, floor: dict, ax=None, title: str | None = None):
     """Grouped bars per category: the auto-encoder's mean Chamfer distance beside the sampling floor."""
-    import matplotlib.pyplot as plt
-
     names = list(chamfer)
     x = np.arange(len(names))
     if ax is None:
@@ -148,8 +142,6 @@ def plot_chamfer_vs_floor(chamfer: dict, floor: dict, ax=None, title: str | None
 
 def tsne_embedding(codes, seed: int = 0, perplexity: float = 30.0) -> np.ndarray:
     """2-D t-SNE (scikit-learn) of shape codes ``(M, D)`` -> ``(M, 2)``; perplexity is capped for small M."""
-    from sklearn.manifold import TSNE
-
     codes = np.asarray(codes, dtype=np.float64)
     if codes.ndim != 2 or len(codes) < 3:
         raise ValueError(f"tsne_embedding: expected codes (M >= 3, D), got shape {codes.shape}")
@@ -159,8 +151,6 @@ def tsne_embedding(codes, seed: int = 0, perplexity: float = 30.0) -> np.ndarray
 
 def plot_embedding(xy, class_ids, ax=None, highlight=None, title: str | None = None, s: float = 8.0):
     """Scatter a 2-D embedding coloured by category; ``highlight`` (boolean mask) draws those points ringed."""
-    import matplotlib.pyplot as plt
-
     xy, class_ids = np.asarray(xy), np.asarray(class_ids)
     if ax is None:
         _, ax = plt.subplots(figsize=(5.2, 4.6))
@@ -181,8 +171,6 @@ def plot_embedding(xy, class_ids, ax=None, highlight=None, title: str | None = N
 
 def plot_cloud_strip(clouds, titles=None, color=None, cell: float = 1.9, s: float = 1.5):
     """One row of 3D scatter plots of canonical clouds (e.g. decoded interpolations)."""
-    import matplotlib.pyplot as plt
-
     fig = plt.figure(figsize=(cell * len(clouds), cell * 1.05))
     for j, cloud in enumerate(clouds):
         ax = new_axes(fig, (1, len(clouds), j + 1))

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.colors import ListedColormap
+from matplotlib.patches import Patch
 
-from csnap_lib.targets import LATENT, ROTATION, SCALE, TRANSLATION
+from .. import geometry
+from ..geometry import CLASS_NAMES
+from ..layout import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 
 
 def _to_numpy(x) -> np.ndarray:
@@ -55,8 +61,6 @@ def heatmap_panels(rgb, maps: dict, peaks: dict | None = None, stride: int = 8, 
 
     ``peaks`` optionally maps the same titles to peak lists. Returns the figure (notebook 05).
     """
-    import matplotlib.pyplot as plt
-
     n = len(maps)
     H, W = _to_numpy(rgb).shape[:2]
     fig, axes = plt.subplots(1, n, figsize=(size * n, size * H / W + 0.4), squeeze=False)
@@ -67,8 +71,6 @@ def heatmap_panels(rgb, maps: dict, peaks: dict | None = None, stride: int = 8, 
 
 
 def _panel(ax, a, mask, title, cmap="coolwarm", symmetric=True):
-    import matplotlib
-
     a = np.where(mask, a, np.nan) if mask is not None else a
     finite = a[np.isfinite(a)]
     if finite.size:
@@ -94,13 +96,11 @@ def param_channels_figure(params, mask=None, latent_channels: int = 6, size: flo
     translation ``t_x, t_y, t_z`` (m) and the scale ``s`` (m). With ``mask`` (h, w) the cells outside it are
     grey (they never enter the loss). Returns the figure.
     """
-    import matplotlib.pyplot as plt
-
     p = _to_numpy(params)
     while p.ndim > 3 and p.shape[0] == 1:
         p = p[0]
-    if p.ndim != 3 or p.shape[0] != 141:
-        raise ValueError(f"param_channels_figure: expected (141, h, w), got {p.shape}")
+    if p.ndim != 3 or p.shape[0] != PARAM_DIM:
+        raise ValueError(f"param_channels_figure: expected ({PARAM_DIM}, h, w), got {p.shape}")
     m = None if mask is None else _squeeze_map(mask).astype(bool)
     h, w = p.shape[1:]
     cols = max(9, latent_channels)
@@ -132,11 +132,6 @@ def class_map_overlay(ax, rgb, semantic, stride: int = 8, alpha: float = 0.5, ti
                       legend: bool = True):
     """Draw a class-id map (h, w) (0 = background, transparent) over ``rgb`` (H, W, 3) with one colour per class,
     and (``legend``) a legend of the classes present (notebook 06)."""
-    from matplotlib.colors import ListedColormap
-    from matplotlib.patches import Patch
-
-    from csnap_lib.geometry import CLASS_NAMES
-
     img = _to_numpy(rgb)
     sem = _squeeze_map(semantic).astype(float)
     H, W = img.shape[:2]
@@ -158,8 +153,6 @@ def loss_curves(history: dict, ax=None, log: bool = True, title: str | None = No
 
     With ``smooth > 1`` each curve is drawn faintly and, on top, its running mean over ``smooth`` steps.
     """
-    import matplotlib.pyplot as plt
-
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 3))
     for name, values in history.items():
@@ -192,8 +185,6 @@ def live_loss_panels(live: dict, reference: dict | None = None, terms=("total", 
     reference is drawn in grey up to ``max_step`` (default: twice the live run's last step), on a logarithmic
     step axis with ``log_x`` so that a short run's start and a long run's end both show. Returns the figure.
     """
-    import matplotlib.pyplot as plt
-
     terms = [t for t in terms if t in live or (reference and t in reference)]
     fig, axes = plt.subplots(1, len(terms), figsize=(2.6 * len(terms), 2.4), squeeze=False)
     last = live["step"][-1] if live.get("step") else 1
@@ -224,8 +215,6 @@ def live_loss_panels(live: dict, reference: dict | None = None, terms=("total", 
 
 def points_overlay(ax, rgb, clouds, K, colors=None, size: float = 1.0, title: str | None = None):
     """Project camera-frame point clouds (a list of ``(n, 3)``) onto ``rgb`` with ``K``, one colour each (notebook 06)."""
-    from csnap_lib import geometry
-
     img = _to_numpy(rgb)
     H, W = img.shape[:2]
     ax.imshow(img)

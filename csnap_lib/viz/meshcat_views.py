@@ -26,9 +26,19 @@ import html
 import json
 from pathlib import Path
 
+import meshcat
+import meshcat.geometry as mcg
 import numpy as np
+import umsgpack
+from IPython.display import HTML
+from matplotlib.colors import to_rgb
+from meshcat.commands import Delete, SetObject, SetProperty, SetTransform
+from meshcat.path import Path as MPath
 
-from csnap_lib import geometry
+from .. import geometry
+from .frames import frustum_corners
+from .images import CLASS_COLORS
+from .scene3d import ground_truth_points
 
 # camera frame (x right, y down, z forward) -> meshcat (z up): (x, y, z) -> (x, z, -y)
 CAMERA_TO_MESHCAT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -37,15 +47,11 @@ CAMERA_TO_MESHCAT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]
 @functools.lru_cache(maxsize=1)
 def viewer_script_b64() -> str:
     """meshcat's bundled viewer script, gzip-compressed and base64-encoded (an ASCII str, about 0.29 MB)."""
-    import meshcat
-
     js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_bytes()
     return base64.b64encode(gzip.compress(js, compresslevel=9, mtime=0)).decode("ascii")
 
 
 def _rgb(color) -> np.ndarray:
-    from matplotlib.colors import to_rgb
-
     return np.asarray(to_rgb(color), np.float32)
 
 
@@ -55,8 +61,6 @@ def _hex(color) -> int:
 
 
 def _path(name: str):
-    from meshcat.path import Path as MPath
-
     parts = tuple(p for p in name.split("/") if p)
     if not parts:
         raise ValueError("a meshcat path needs at least one name, got an empty string")
@@ -84,9 +88,6 @@ def points(name: str, pts, color="k", size: float = 0.005, max_points: int = 400
 
     ``color`` is one matplotlib colour or an (N, 3) array of RGB values in [0, 1] (uint8 is scaled); the cloud
     is thinned to at most ``max_points`` points (every k-th) to keep the notebook small."""
-    from meshcat import geometry as g
-    from meshcat.commands import SetObject
-
     p = _xyz(pts, "points")
     if isinstance(color, str) or np.ndim(color) == 1:
         c = np.tile(_rgb(color), (len(p), 1))
@@ -96,19 +97,16 @@ def points(name: str, pts, color="k", size: float = 0.005, max_points: int = 400
         if c.shape != p.shape:
             raise ValueError(f"points: colours must be (N, 3) like the points {p.shape}, got {c.shape}")
     p, c = thin(p, max_points, c)
-    return SetObject(g.PointsGeometry(p.T.copy(), color=c.T.copy()), g.PointsMaterial(size=size), _path(name))
+    return SetObject(mcg.PointsGeometry(p.T.copy(), color=c.T.copy()), mcg.PointsMaterial(size=size), _path(name))
 
 
 def lines(name: str, segments, color="k"):
     """A ``SetObject`` command of line segments ``(E, 2, 3)`` (camera frame, metres) at ``/meshcat/<name>``."""
-    from meshcat import geometry as g
-    from meshcat.commands import SetObject
-
     s = np.asarray(segments, dtype=np.float32)
     if s.ndim != 3 or s.shape[1:] != (2, 3):
         raise ValueError(f"lines: expected segments of shape (E, 2, 3), got {s.shape}")
     pos = s.reshape(-1, 3).T.copy()  # (3, 2E)
-    return SetObject(g.LineSegments(g.PointsGeometry(pos), g.LineBasicMaterial(color=_hex(color))), path=_path(name))
+    return SetObject(mcg.LineSegments(mcg.PointsGeometry(pos), mcg.LineBasicMaterial(color=_hex(color))), path=_path(name))
 
 
 def box_segments(corners) -> np.ndarray:
@@ -140,8 +138,6 @@ def frame(name: str, T_cam_frame, length: float = 0.05) -> list:
 
 def frustum_segments(K, width: int, height: int, depth: float = 0.2) -> np.ndarray:
     """The 8 edges ``(8, 2, 3)`` of the camera pyramid: centre to the image corners at ``depth``, and the rectangle."""
-    from csnap_lib.viz.frames import frustum_corners
-
     c = frustum_corners(K, width, height, depth)  # (4, 3)
     o = np.zeros(3)
     return np.stack([[o, c[i]] for i in range(4)] + [[c[i], c[(i + 1) % 4]] for i in range(4)])
@@ -164,9 +160,6 @@ def finish_scene(commands: list, centre_points=None) -> list:
     """A scene's full command list: clear ``/meshcat``, the ``commands``, then the turn to z up, the
     centring (on the bounding box of ``centre_points``, a list of (N, 3) arrays, camera frame), the
     viewer's starting camera, and a light background without meshcat's grid and axes."""
-    from meshcat.commands import Delete, SetProperty, SetTransform
-    from meshcat.path import Path as MPath
-
     T, cam = _centre_and_camera(list(centre_points or []))
     return ([Delete(MPath(("meshcat",)))] + list(commands)
             + [SetTransform(T, MPath(("meshcat",))),
@@ -177,8 +170,6 @@ def finish_scene(commands: list, centre_points=None) -> list:
 
 
 def _pack(cmd) -> str:
-    import umsgpack
-
     return base64.b64encode(umsgpack.packb(cmd.lower())).decode("ascii")
 
 
@@ -238,8 +229,6 @@ def show(scenes: dict, height: int = 420, title: str = "3D view"):
     """An ``IPython.display.HTML`` iframe of :func:`page_html` for a notebook cell (notebooks 01, 03, 04, 08).
 
     Use one call per notebook: put all the notebook's scenes in ``scenes`` and the viewer is stored once."""
-    from IPython.display import HTML
-
     srcdoc = html.escape(page_html(scenes, title=title), quote=True)
     return HTML(f'<div class="csnap-3d"><iframe srcdoc="{srcdoc}" style="width: 100%; height: {int(height)}px; '
                 'border: 1px solid #ddd"></iframe></div>')
@@ -268,8 +257,6 @@ def _object_corners(T, scale, size) -> np.ndarray:
 def ground_truth_scene(scene: dict, max_points: int = 6000, axes: bool = True) -> list:
     """A rendered scene's depth as a point cloud in its own colours, with every object's true 3D box in its
     class colour and its canonical axes (notebook 03). ``scene`` is a ``dataset`` scene dict."""
-    from csnap_lib.viz.images import CLASS_COLORS
-
     pts, (v, u) = geometry.depth_to_points(scene["depth"], scene["K"], return_pixels=True)
     cmds = [points("depth_cloud", pts, np.asarray(scene["rgb"])[v, u], size=0.008, max_points=max_points)]
     for i, cid in enumerate(scene["class_ids"]):
@@ -301,9 +288,6 @@ def predictions_scene(detections, scene: dict, max_points: int = 400, observed: 
     """Predicted point clouds and boxes (class colours) next to the ground truth (grey surfaces, white boxes)
     and the observed depth (black dots) of a test scene (notebook 08). Each group can be hidden in the
     viewer's scene tree (``predicted``, ``ground_truth``, ``observed``)."""
-    from csnap_lib.viz.images import CLASS_COLORS
-    from csnap_lib.viz.scene3d import ground_truth_points
-
     cmds, centre = [], []
     for k, d in enumerate(detections):
         p = np.asarray(d.points_cam)

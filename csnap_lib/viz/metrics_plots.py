@@ -7,9 +7,10 @@ threshold (rotation ignored). One line per class, the mean dashed.
 
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
 import numpy as np
 
-from csnap_lib.geometry import CLASS_NAMES
+from ..geometry import CLASS_NAMES
 
 CLASS_COLORS = {1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c", 4: "#d62728", 5: "#9467bd", 6: "#8c564b"}
 
@@ -22,8 +23,6 @@ def plot_ap_curves(iou_aps, pose_aps, iou_thresholds, degree_thresholds, shift_t
     given to it (without the 360 degrees / 100 cm it appends). The rotation panel reads the last shift column
     (100 cm: translation ignored), the translation panel the last degree row (360 degrees). Returns the figure.
     """
-    import matplotlib.pyplot as plt
-
     iou_aps = np.asarray(iou_aps, dtype=np.float64)
     pose_aps = np.asarray(pose_aps, dtype=np.float64)
     iou_t = np.asarray(iou_thresholds, dtype=np.float64).reshape(-1)

@@ -7,11 +7,17 @@ the true surface samples of every category object (``shapes.make_shape(...).poin
 
 from __future__ import annotations
 
+import matplotlib.colors as mcolors
+import matplotlib.pyplot as plt
+import meshcat.geometry as mcg
 import numpy as np
+from meshcat.commands import SetObject, SetTransform
+from meshcat.path import Path as MPath
 
-from csnap_lib import geometry, shapes
-from csnap_lib.viz.frames import camera_to_plot, set_axes_equal
-from csnap_lib.viz.images import CLASS_COLORS
+from .. import geometry, shapes
+from .frames import camera_to_plot, set_axes_equal
+from .images import CLASS_COLORS
+from .shapes3d import meshcat_page
 
 # (elevation, azimuth) of the two static viewpoints
 VIEWS = ((20.0, -90.0), (55.0, -35.0))
@@ -34,8 +40,6 @@ def plot_reconstruction(detections, scene: dict | None = None, fig=None, positio
                         views=VIEWS, point_size: float = 1.0, backproject_depth: bool = True):
     """The reconstructed point clouds (class colours) from two viewpoints; ground truth in grey when ``scene``
     is given, and the observed depth as faint dots (notebook 08). Returns the figure."""
-    import matplotlib.pyplot as plt
-
     if fig is None:
         fig = plt.figure(figsize=(12, 5))
         grid, positions = (1, 2), (1, 2)
@@ -79,32 +83,25 @@ def meshcat_commands(detections, scene: dict | None = None, point_size: float = 
 
     Each cloud is thinned to at most ``max_points`` points (every k-th point), which keeps a notebook that
     embeds the page small."""
-    import matplotlib.colors as mcolors
-    from meshcat import geometry as g
-    from meshcat.commands import SetObject, SetTransform
-    from meshcat.path import Path as MPath
-
     cmds = []
     to_z_up = np.eye(4)
     to_z_up[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera (y down, z forward) -> meshcat (z up)
     for k, d in enumerate(detections):
         pts = _thin(np.asarray(d.points_cam, np.float32), max_points).T  # (3, P)
         rgb = np.array(mcolors.to_rgb(CLASS_COLORS.get(d.class_id, "m")), np.float32)
-        cmds.append(SetObject(g.PointsGeometry(pts, color=np.tile(rgb[:, None], pts.shape[1])),
-                              g.PointsMaterial(size=point_size), MPath(("meshcat", "predicted", f"{k:02d}_{d.class_name}"))))
+        cmds.append(SetObject(mcg.PointsGeometry(pts, color=np.tile(rgb[:, None], pts.shape[1])),
+                              mcg.PointsMaterial(size=point_size), MPath(("meshcat", "predicted", f"{k:02d}_{d.class_name}"))))
     if scene is not None:
         for k, (cid, p) in enumerate(ground_truth_points(scene)):
             pts = _thin(np.asarray(p, np.float32), max_points).T
-            cmds.append(SetObject(g.PointsGeometry(pts, color=np.full(pts.shape, 0.6, np.float32)),
-                                  g.PointsMaterial(size=point_size * 0.8),
+            cmds.append(SetObject(mcg.PointsGeometry(pts, color=np.full(pts.shape, 0.6, np.float32)),
+                                  mcg.PointsMaterial(size=point_size * 0.8),
                                   MPath(("meshcat", "ground_truth", f"{k:02d}_{geometry.CLASS_NAMES[cid]}"))))
-    cmds.append(SetObject(g.triad(0.1), path=MPath(("meshcat", "camera"))))
+    cmds.append(SetObject(mcg.triad(0.1), path=MPath(("meshcat", "camera"))))
     cmds.append(SetTransform(to_z_up, MPath(("meshcat",))))
     return cmds
 
 
 def meshcat_html(detections, scene: dict | None = None) -> str:
     """A self-contained interactive HTML page of the reconstruction (no server, no network) (notebook 08)."""
-    from csnap_lib.viz.shapes3d import meshcat_page
-
     return meshcat_page(meshcat_commands(detections, scene), title="CenterSnap reconstruction")

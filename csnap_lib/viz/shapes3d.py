@@ -15,9 +15,20 @@ from __future__ import annotations
 import base64
 from pathlib import Path
 
+import matplotlib.pyplot as plt
+import meshcat
+import meshcat.geometry as mcg
 import numpy as np
+import umsgpack
+from IPython.display import HTML
+from matplotlib.colors import to_rgb
+from meshcat.commands import SetObject, SetTransform
+from meshcat.path import Path as MPath
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from trimesh.remesh import subdivide_to_size
 
 from ..geometry import BOX_EDGES, CLASS_NAMES, box_corners
+from ..shapes import STYLE_RANGES, param_space
 
 CATEGORY_COLORS = {
     0: "#9e9e9e",  # distractor
@@ -42,8 +53,6 @@ def to_plot(points) -> np.ndarray:
 
 
 def _rgb(color) -> np.ndarray:
-    from matplotlib.colors import to_rgb
-
     return np.asarray(to_rgb(color))
 
 
@@ -94,9 +103,6 @@ def plot_mesh(ax, obj, color=None, alpha: float = 1.0, part_colors: bool = True,
     faces are split to ``max_edge``, and thin decals (screen, keyboard) are painted last. Set the view
     (``style_axes``) before calling: culling uses it.
     """
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-    from trimesh.remesh import subdivide_to_size
-
     class_id = getattr(obj, "class_id", 0)
     base = _rgb(color if color is not None else CATEGORY_COLORS.get(class_id, "#9e9e9e"))
     el, az = np.radians(ax.elev), np.radians(ax.azim)
@@ -158,8 +164,6 @@ def shape_grid(shapes, ncols: int = 6, kind: str = "mesh", titles=None, cell: fl
                elev: float = 22.0, azim: float = -62.0, frame: bool = False, bbox: bool = False,
                point_size: float = 0.6, suptitle: str | None = None):
     """A figure of many shapes (meshes or point samples), one small 3D axes each (notebook 02)."""
-    import matplotlib.pyplot as plt
-
     if kind not in ("mesh", "points"):
         raise ValueError(f"shape_grid: kind must be 'mesh' or 'points', got {kind!r}")
     shapes = list(shapes)
@@ -188,8 +192,6 @@ def shape_grid(shapes, ncols: int = 6, kind: str = "mesh", titles=None, cell: fl
 def show_shape(shape, views=((22.0, -62.0), (0.0, -90.0), (90.0, -90.0)), points: bool = True,
                frame: bool = True, cell: float = 2.6, title: str | None = None):
     """One shape from several views (3/4, front, top) plus its point sample: the explorer's picture (notebook 02)."""
-    import matplotlib.pyplot as plt
-
     n = len(views) + int(points)
     fig = plt.figure(figsize=(cell * n, cell))
     names = {(22.0, -62.0): "3/4 view", (0.0, -90.0): "front (+z)", (90.0, -90.0): "top (+y)"}
@@ -238,10 +240,8 @@ def plot_profiles(ax, profiles, labels=None, colors=None, spacing: float | None 
 
 def param_table(class_id: int) -> str:
     """A markdown table of a category's parameters: the full slider range and, per style, the sampled range (notebook 02)."""
-    from .. import shapes
-
-    space = shapes.param_space(class_id)
-    styles = shapes.STYLE_RANGES.get(class_id, {})
+    space = param_space(class_id)
+    styles = STYLE_RANGES.get(class_id, {})
     head = ["parameter", "range"] + [f"`{st}`" for st in styles]
     rows = []
     for name, rg in space.items():
@@ -267,10 +267,6 @@ def meshcat_scene_commands(objects, spacing: float = 1.15, frames: bool = True, 
     ``objects`` holds Shapes (or trimeshes); they are placed side by side along x, standing on the grid.
     Meshcat is z up, so each object gets the rotation canonical ``(x, y, z) -> (x, -z, y)``.
     """
-    from meshcat import geometry as g
-    from meshcat.commands import SetObject, SetTransform
-    from meshcat.path import Path as MPath
-
     R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # canonical (y up) -> meshcat (z up)
     cmds = []
     objects = list(objects)
@@ -281,15 +277,15 @@ def meshcat_scene_commands(objects, spacing: float = 1.15, frames: bool = True, 
         lo = min(m.bounds[0][1] for m in _parts_of(obj).values())
         for name, m in _parts_of(obj).items():
             col = PART_COLORS.get(name, base)
-            geom = g.TriangularMeshGeometry(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32))
-            cmds.append(SetObject(geom, g.MeshLambertMaterial(color=_hex(col)), MPath(root + (name,))))
+            geom = mcg.TriangularMeshGeometry(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32))
+            cmds.append(SetObject(geom, mcg.MeshLambertMaterial(color=_hex(col)), MPath(root + (name,))))
         if points and hasattr(obj, "points"):
             pts = np.asarray(obj.points, np.float32).T  # (3, N)
-            cmds.append(SetObject(g.PointsGeometry(pts, color=np.tile([[0.1], [0.1], [0.1]], pts.shape[1])
+            cmds.append(SetObject(mcg.PointsGeometry(pts, color=np.tile([[0.1], [0.1], [0.1]], pts.shape[1])
                                                    .astype(np.float32)),
-                                  g.PointsMaterial(size=0.01), MPath(root + ("points",))))
+                                  mcg.PointsMaterial(size=0.01), MPath(root + ("points",))))
         if frames:
-            cmds.append(SetObject(g.triad(0.4), path=MPath(root + ("frame",))))
+            cmds.append(SetObject(mcg.triad(0.4), path=MPath(root + ("frame",))))
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = [(i - (len(objects) - 1) / 2) * spacing, 0.0, -lo]
@@ -308,9 +304,6 @@ def meshcat_html(objects, spacing: float = 1.15, frames: bool = True, points: bo
 
 def meshcat_page(commands, title: str = "MeshCat") -> str:
     """A self-contained HTML page that replays meshcat ``commands`` in meshcat's bundled viewer (no server)."""
-    import meshcat
-    import umsgpack
-
     js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
     calls = []
     for cmd in commands:
@@ -327,8 +320,6 @@ def meshcat_page(commands, title: str = "MeshCat") -> str:
 
 def meshcat_iframe(html: str, height: int = 420):
     """Wrap a static meshcat page in an ``<iframe srcdoc>`` for display in a notebook (no server)."""
-    from IPython.display import HTML
-
     srcdoc = html.replace("&", "&amp;").replace('"', "&quot;")
     return HTML(f'<div style="height: {int(height)}px; width: 100%; overflow: hidden; resize: both">'
                 f'<iframe srcdoc="{srcdoc}" style="width: 100%; height: 100%; border: none"></iframe></div>')
