@@ -204,7 +204,7 @@ def test_train_or_load_caches_and_latent_codes_are_deterministic(tmp_data_root, 
     """Reads the shape bank (tiny preset, 2 steps of training)."""
     cfg = preset("tiny").replace(ae={"steps": 2})
     model = train.train_or_load(cfg, "ae", progress=False)
-    assert train.ae_weights_path(cfg).exists() and not train.ae_checkpoint_path(cfg).exists()
+    assert weights.trained_path(cfg, "ae").exists() and not weights.checkpoint_path(cfg, "ae").exists()
     assert len(model.history["loss"]) == 2
 
     def no_training(*args, **kwargs):

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from csnap_lib import dataset, evaluate, geometry, inference, metrics, paths, shapes, train
+from csnap_lib import dataset, evaluate, geometry, inference, metrics, paths, shapes, weights
 from csnap_lib.config import preset
 from csnap_lib.targets import min_pixels_at
 
@@ -179,7 +179,7 @@ def test_update_json_merges(tmp_path):
 
 
 def test_cli_writes_the_centersnap_sections(tmp_path):
-    if not train.net_weights_path(CFG).exists() or not train.ae_weights_path(CFG).exists():
+    if not weights.trained_path(CFG, "net").exists() or not weights.trained_path(CFG, "ae").exists():
         pytest.skip("tiny weights are trained by `make test` before the tests; run it once")
     path = tmp_path / "eval.json"
     path.write_text(json.dumps({"autoencoder": {"chamfer_mean": 0.5}}))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import evaluate, geometry, inference, paths
+from csnap_lib import evaluate, geometry, inference, paths, weights
 from csnap_lib.config import preset
 from csnap_lib.facing import soft_labels
 from csnap_lib.layout import PARAM_DIM, ROTATION, SCALE, TRANSLATION
@@ -135,9 +135,8 @@ def test_demo_explains_missing_weights(tmp_path):
 
 
 def test_demo_runs_on_the_committed_sample_with_tiny_weights(tmp_path):
-    from csnap_lib import train
 
-    if not train.net_weights_path(CFG).exists():
+    if not weights.trained_path(CFG, "net").exists():
         pytest.skip("tiny weights are trained by `make test` before the notebooks; run it once")
     out = tmp_path / "result.png"
     done = subprocess.run([sys.executable, "-m", "csnap_lib", "demo", str(SAMPLE), "--out", str(out),

@@ -84,7 +84,7 @@ def test_a_checkpoint_of_another_configuration_is_refused(data_root, tmp_path):
         train.train_network(cfg.replace(net={"lr": 5e-4}), checkpoint_path=tmp_path / "c.ck",
                             weights_path=tmp_path / "c2.pt", progress=False)
     with pytest.raises(ValueError, match="not a CenterSnap network"):
-        weights.load_network(train.ae_weights_path(preset("tiny")))
+        weights.load_network(weights.trained_path(preset("tiny"), "ae"))
 
 
 def test_a_share_of_the_samples_keeps_the_clean_input_depth(data_root):

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 from ..config import Config
 from .autoencoder import (
-    ae_checkpoint_path,
-    ae_weights_path,
     latent_codes,
     latent_codes_path,
     train_autoencoder,
@@ -34,8 +32,6 @@ from .network import (
     color_jitter,
     distributed_context,
     make_loader,
-    net_checkpoint_path,
-    net_weights_path,
     network_train_step,
     quick_pose_figures,
     to_device,
@@ -45,8 +41,6 @@ from .network import (
 )
 
 __all__ = [
-    "ae_checkpoint_path",
-    "ae_weights_path",
     "check_training_allowed",
     "collate_net",
     "color_jitter",
@@ -58,8 +52,6 @@ __all__ = [
     "make_adam",
     "make_loader",
     "MODELS",
-    "net_checkpoint_path",
-    "net_weights_path",
     "NetSamples",
     "network_train_step",
     "quick_pose_figures",

@@ -32,16 +32,6 @@ from ..weights import (
 from .common import check_training_allowed, cosine_lr
 
 
-def ae_weights_path(cfg: Config) -> Path:
-    """Where training writes the auto-encoder: ``<data root>/trained/autoencoder_<name>_<fingerprint>.pt``."""
-    return weights.trained_path(cfg, "ae")
-
-
-def ae_checkpoint_path(cfg: Config) -> Path:
-    """The in-progress checkpoint beside the trained weights (deleted when training finishes)."""
-    return weights.checkpoint_path(cfg, "ae")
-
-
 def training_batch(points: torch.Tensor, index: torch.Tensor, n_in: int, jitter: float,
                    generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """One auto-encoder batch: ``(input, target)`` for the rows ``index`` of ``points`` (notebook 04).
@@ -79,7 +69,7 @@ def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint
     distinct shapes, feeds a jittered random subset of ``cfg.ae.n_in_points`` of their points to the
     encoder and minimises the Chamfer distance of the decoded ``cfg.ae.n_out_points`` to the full ground
     truth. Every ``checkpoint_every`` steps the state is saved atomically to ``checkpoint_path`` (default
-    :func:`ae_checkpoint_path`; ``None`` with ``checkpoint_every=0`` saves nothing); with ``resume=True``
+    ``weights.checkpoint_path(cfg, "ae")``; ``None`` with ``checkpoint_every=0`` saves nothing); with ``resume=True``
     a matching checkpoint is continued. ``callback(step, loss)`` is called after every step (a live plot;
     raising in it interrupts training). ``model`` trains a given auto-encoder instead of a fresh
     ``build_autoencoder(cfg.ae)`` (notebook 04 compares the official encoder without BatchNorm).
@@ -99,7 +89,7 @@ def train_autoencoder(cfg: Config, points=None, checkpoint_path=None, checkpoint
     warmup = max(1, a.steps // 50)
     key = {"fingerprint": cfg.fingerprint(*AE_SECTIONS), "n_shapes": int(len(points)), **model.hparams()}
     if checkpoint_path is None and checkpoint_every:
-        checkpoint_path = ae_checkpoint_path(cfg)
+        checkpoint_path = weights.checkpoint_path(cfg, "ae")
     if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
         ck = load_checkpoint(checkpoint_path)
         if ck.get("key") == key:
@@ -147,7 +137,7 @@ def train_or_load_autoencoder(cfg: Config, force: bool = False, progress: bool =
                               callback=None, allow_training: bool | None = None) -> PointCloudAE:
     """The preset's trained auto-encoder: cached weights when present, else train and cache (notebook 04).
 
-    The weights file is :func:`ae_weights_path`; an interrupted training resumes from its checkpoint.
+    The weights file is ``weights.trained_path(cfg, "ae")``; an interrupted training resumes from its checkpoint.
     The returned model is in eval mode and carries ``model.history`` (loss per step, seconds).
     ``allow_training``: see ``common.check_training_allowed``.
     """
@@ -157,9 +147,9 @@ def train_or_load_autoencoder(cfg: Config, force: bool = False, progress: bool =
         model, history = load_autoencoder(found[0], cfg)
         model.weights_file, model.weights_source = found
     else:
-        path = ae_weights_path(cfg)
+        path = weights.trained_path(cfg, "ae")
         ensure_dir(path.parent)
-        ck = ae_checkpoint_path(cfg)
+        ck = weights.checkpoint_path(cfg, "ae")
         model, history = train_autoencoder(cfg, checkpoint_path=ck, resume=not force, progress=progress,
                                            callback=callback)
         save_autoencoder(path, model, cfg, history)

@@ -40,16 +40,6 @@ from .autoencoder import latent_codes
 from .common import check_training_allowed, cosine_lr, make_adam
 
 
-def net_weights_path(cfg: Config) -> Path:
-    """Where training writes the network: ``<data root>/trained/centersnap_<name>_<fingerprint>.pt`` (notebook 07)."""
-    return weights.trained_path(cfg, "net")
-
-
-def net_checkpoint_path(cfg: Config) -> Path:
-    """The resumable training state beside the trained weights (removed when training finishes)."""
-    return weights.checkpoint_path(cfg, "net")
-
-
 def color_jitter(rgb: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
     """Random brightness, contrast, saturation and hue of a uint8 image (H, W, 3) (notebook 07)."""
     # every step is a 3x3 colour matrix (or a shift); they are combined first and applied once, channel by
@@ -281,8 +271,8 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
     rank, world = distributed_context()
     device = torch.device(device) if device is not None else default_device()
     epochs = cfg.net.epochs if epochs is None else int(epochs)
-    checkpoint_path = Path(checkpoint_path or net_checkpoint_path(cfg))
-    weights_path = Path(weights_path or net_weights_path(cfg))
+    checkpoint_path = Path(checkpoint_path or weights.checkpoint_path(cfg, "net"))
+    weights_path = Path(weights_path or weights.trained_path(cfg, "net"))
     train_set, val_set = _training_data(cfg, rank, world, progress, max_val_scenes)
     torch.manual_seed(cfg.net.seed)
     model = build_model(cfg, device)
@@ -450,7 +440,7 @@ def train_or_load_network(cfg: Config, force: bool = False, progress: bool = Tru
         model = load_network(found[0], cfg)[0]
         model.weights_file, model.weights_source = found
         return model
-    path = net_weights_path(cfg)
+    path = weights.trained_path(cfg, "net")
     if force:
         path.unlink(missing_ok=True)
     model = train_network(cfg, progress=progress, **kwargs)[0]
