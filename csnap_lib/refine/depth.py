@@ -106,13 +106,31 @@ def _box_pixel_rect(R, t, centre, half, K, shape):
 
 
 # ------------------------------------------------------------------------------------- observed points
+def _image_normals(d: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The normals (H, W, 3) of the whole depth image ``d`` as :func:`_observed_points` computes them for a crop
+    (from the depth rounded to float32): one image's detections and yaw turns then share one computation."""
+    return estimate_normals(d.astype(np.float32), K)
+
+
+def _crop_normals(d: np.ndarray, K: np.ndarray, rect) -> np.ndarray:
+    """The normals (h, w, 3) of the pixel rectangle ``rect`` = ``(v0, v1, u0, u1)`` of ``d``, from the rectangle
+    grown by one pixel (a normal needs its neighbours): the same values as :func:`_image_normals` there."""
+    v0, v1, u0, u1 = rect
+    pv0, pv1, pu0, pu1 = max(v0 - 1, 0), min(v1 + 1, d.shape[0]), max(u0 - 1, 0), min(u1 + 1, d.shape[1])
+    K_pad = K.copy()
+    K_pad[0, 2] -= pu0
+    K_pad[1, 2] -= pv0
+    return estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+
+
 def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist: float,
-                     any_yaw: bool = False):
+                     any_yaw: bool = False, normals: np.ndarray | None = None):
     """The observed points of the depth image that may belong to the posed model, with their normals.
 
     Back-projects the valid pixels of the rectangle the model's box (scaled by ``crop_margin``, grown by
     ``max_corr_dist``; with ``any_yaw`` widened in x and z so that it holds the box turned by any angle about
-    its up axis) covers in the image, at most about 8000 of them, and keeps those inside that box.
+    its up axis) covers in the image, at most about 8000 of them, and keeps those inside that box. The normals
+    come from ``normals`` (H, W, 3), the image's :func:`_image_normals`, when given, else from the rectangle.
     Returns ``(Q (n, 3), N (n, 3), pixel step, box centre, box half extents)``, or None (fewer than 6 points).
     """
     # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
@@ -125,12 +143,7 @@ def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist:
     if v1 <= v0 or u1 <= u0:
         return None
     pts = _backproject_image(d, K, (v0, v1, u0, u1))  # (h, w, 3) the crop in the camera frame
-    pad = 1  # normals need one pixel of context around the crop
-    pv0, pv1, pu0, pu1 = max(v0 - pad, 0), min(v1 + pad, d.shape[0]), max(u0 - pad, 0), min(u1 + pad, d.shape[1])
-    K_pad = K.copy()
-    K_pad[0, 2] -= pu0
-    K_pad[1, 2] -= pv0
-    nrm = estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+    nrm = _crop_normals(d, K, (v0, v1, u0, u1)) if normals is None else normals[v0:v1, u0:u1]
     keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
     step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
     keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
