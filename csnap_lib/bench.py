@@ -240,7 +240,7 @@ def bench_train(repeat: int = 10) -> dict:
         train.network_train_step(model, opt, batch, cfg, device, cfg.net.lr)
         sync()
     step_s = timeit(step, repeat=repeat, warmup=3)
-    n_train = cfg.data.n_train
+    n_train = cfg.scene_count("train")
     return {"train_step_s": round(step_s, 3), "train_data_s_per_batch": round(data_s, 3),
             "train_step_total_s": round(step_s + data_s, 3), "train_batch": b,
             "train_resolution": f"{cfg.render.width}x{cfg.render.height}", "train_device": str(device),
