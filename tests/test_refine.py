@@ -7,9 +7,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from csnap_lib import geometry as G
 from csnap_lib import refine
+from csnap_lib.refine import depth as refine_depth
+from csnap_lib.refine import icp as refine_icp
 
 W, H = 160, 120
 K = G.intrinsics(W, H)
@@ -482,3 +485,85 @@ def test_refine_detections_fits_the_pose_with_the_cloud_as_decoded(scene):
     np.testing.assert_allclose(out.R, right.R, atol=1e-9)
     np.testing.assert_allclose(out.t, right.t, atol=1e-9)
     assert np.array_equal(out.points_canon, told.points_canon)  # the reported cloud stays as it was
+
+
+# --------------------------------------------------------------------------- batched and sampled pieces
+def observed_sample(depth, step=2):
+    """Every ``step``-th pixel with depth and a normal: points (n, 3) and normals (n, 3) in the camera frame."""
+    pts = refine._backproject_image(depth.astype(float), K)[::step, ::step]
+    nrm = refine.estimate_normals(depth, K)[::step, ::step]
+    keep = (depth[::step, ::step] > 0) & (np.linalg.norm(nrm, axis=-1) > 0)
+    return pts[keep], nrm[keep]
+
+
+def pose_terms_one_by_one(model, R, t, Qc, Nc, max_corr_dist, huber):
+    """The residuals of :func:`refine_icp._pose_terms` as first written: the 2 nearest posed model points of every
+    observed point from a k-d tree over the posed cloud, in the camera frame."""
+    X, NX = model.sP @ R.T + t, model.Nm @ R.T
+    dist, idx = cKDTree(X).query(Qc, k=2, distance_upper_bound=max_corr_dist)
+    ok = np.isfinite(dist) & (np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= 0.8)
+    first = np.argmax(ok, axis=1)
+    has = ok[np.arange(len(Qc)), first]
+    r = np.einsum("ij,ij->i", Nc[has], X[idx[np.arange(len(Qc)), first][has]] - Qc[has])
+    truncated = float(refine_icp._huber(np.array(max_corr_dist), huber))
+    each = np.full(len(Qc), truncated)
+    each[has] = np.minimum(refine_icp._huber(r, huber), truncated)
+    return each
+
+
+def test_pose_terms_of_many_poses_equal_one_at_a_time(scene):
+    T_cw, R, t, depth, P = scene
+    Qc, Nc = observed_sample(depth)
+    model = refine_icp._model(P, S)
+    rng = np.random.default_rng(13)
+    poses = [(R, t)] + [perturb(R, t, rng, deg=4.0, cm=1.0) for _ in range(3)] + [(R @ G.rot_y(1.0), t)]
+    Rs, ts = np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses])
+    args = (Qc, Nc, 0.02, 0.005)
+    kw = {"depth": depth.astype(float), "K": K, "free_space_weight": 4.0}
+    each, free = refine_icp._pose_terms(model, Rs, ts, *args, **kw)
+    assert each.shape == (len(poses), len(Qc)) and free.shape == (len(poses),)
+    for i, (Ri, ti) in enumerate(poses):
+        one_each, one_free = refine_icp._pose_terms(model, Ri[None], ti[None], *args, **kw)
+        assert np.array_equal(one_each[0], each[i]) and one_free[0] == free[i]
+        # the object-frame lookup finds what a k-d tree over the posed cloud finds
+        np.testing.assert_allclose(each[i], pose_terms_one_by_one(model, Ri, ti, *args), rtol=0, atol=1e-15)
+    assert each[0].mean() < each[1:].mean(axis=1).min()  # the true pose explains the depth best
+    assert free[-1] > free[0]  # the turned box floats in front of the observed surface
+    assert np.all(refine_icp._pose_terms(model, Rs, ts, *args)[1] == 0.0)  # no free-space term without a weight
+
+
+@pytest.mark.parametrize("step", [1, 2, 3])
+def test_sampled_normals_are_those_of_the_grown_crop(scene, step):
+    _, _, _, depth, _ = scene
+    d = depth.astype(float)
+    for v0, v1, u0, u1 in [(10, 70, 20, 130), (0, 40, 0, 50), (H - 37, H, W - 61, W), (0, H, 0, W)]:
+        pv0, pv1, pu0, pu1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
+        K_crop = K.copy()
+        K_crop[0, 2] -= pu0
+        K_crop[1, 2] -= pv0
+        crop = refine.estimate_normals(depth[pv0:pv1, pu0:pu1], K_crop)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+        assert np.array_equal(refine_depth._sampled_normals(d, K, (v0, v1, u0, u1), step), crop[::step, ::step])
+
+
+def test_limit_rotation_inside_and_beyond_the_cap():
+    R_ref = G.rot_y(0.3)
+    cap = np.radians(2.0)
+    inside = refine._exp_so3(np.array([0.0, 0.0, 0.99 * cap])) @ R_ref
+    assert refine_icp._limit_rotation(inside, R_ref, cap) is inside  # left as it is
+    beyond = refine._exp_so3(np.array([0.0, 0.03, 0.04])) @ R_ref
+    capped = refine_icp._limit_rotation(beyond, R_ref, cap)
+    assert np.degrees(cap) == pytest.approx(G.rotation_error_deg(capped, R_ref), abs=1e-9)
+
+
+def test_box_masks_are_those_of_the_whole_image():
+    T_cw = camera()
+    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
+    d = raycast(T_cw, truth).astype(float)
+    P = box_surface(1024, np.random.default_rng(7))
+    poses = [(R, t, S, P) for R, t in truth] + [(truth[0][0], truth[0][1] + [0.0, 0.0, -0.9], S, P)]  # behind
+    cloud = refine._backproject_image(d, K).reshape(-1, 3)
+    for mask, (R, t, s, Pc) in zip(refine._box_masks(poses, d, K), poses, strict=True):
+        centre, half = refine._box_of(Pc, s, 1.0)
+        whole = (refine_depth._inside_box(cloud, R, t, centre, half) & (d.reshape(-1) > 0)).reshape(d.shape)
+        assert np.array_equal(mask, whole)
+    assert refine._box_masks(poses, d, K)[0].sum() > 100

@@ -45,8 +45,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .. import geometry
-from .depth import _backproject_image, _box_of, _check_depth_k, _inside_box, estimate_normals
-from .depth import _box_pixel_rect as _box_pixel_rect  # re-exported: the tests use refine._box_pixel_rect
+from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k, _inside_box, estimate_normals
 from .icp import RefineResult, refine_pose
 from .icp import _exp_so3 as _exp_so3  # re-exported: the tests use refine._exp_so3
 from .shape_fit import ShapeFitResult, fit_shape, fit_shapes
@@ -94,13 +93,16 @@ def _pose_of(det: Any) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
 
 def _box_masks(poses, d: np.ndarray, Kc: np.ndarray) -> list[np.ndarray]:
     """Per pose ``(R, t, s, P)`` the (H, W) bool mask of the pixels with depth whose 3D point lies inside the
-    posed model's box."""
-    cloud = _backproject_image(d, Kc).reshape(-1, 3)  # (H*W, 3)
-    has_depth = d.reshape(-1) > 0
+    posed model's box. Only the pixel rectangle that the box covers (:func:`_box_pixel_rect`) can hold one."""
+    cloud = _backproject_image(d, Kc)  # (H, W, 3)
     inside = []
     for R, t, s, P in poses:
         centre, half = _box_of(P, s, 1.0)
-        inside.append((_inside_box(cloud, R, t, centre, half) & has_depth).reshape(d.shape))
+        v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, Kc, d.shape)
+        mask = np.zeros(d.shape, dtype=bool)
+        if v1 > v0 and u1 > u0:
+            mask[v0:v1, u0:u1] = _inside_box(cloud[v0:v1, u0:u1], R, t, centre, half) & (d[v0:v1, u0:u1] > 0)
+        inside.append(mask)
     return inside
 
 
@@ -188,12 +190,13 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     inside = _box_masks(poses, d, Kc) if exclude_others and len(detections) > 1 else []
     user_mask = kwargs.pop("exclude_mask", None)
     searched = {int(c) for c in yaw_search_classes}
+    d_icp = d.astype(np.float32)  # the ICP's depth
     results, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = _exclusion_mask(i, inside, user_mask, d.shape)
         cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
         fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
-        res = fit(P, R, t, s, d.astype(np.float32), Kc, exclude_mask=mask, **kwargs)
+        res = fit(P, R, t, s, d_icp, Kc, exclude_mask=mask, **kwargs)
         results.append(res)
         masks.append(mask)
     shapes = [None] * len(detections)

@@ -38,8 +38,13 @@ def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarra
     ``(v0, v1, u0, u1)`` only that rectangle of the image, (v1 - v0, u1 - u0, 3)."""
     h, w = depth.shape
     v0, v1, u0, u1 = (0, h, 0, w) if rect is None else rect
-    crop = depth[v0:v1, u0:u1]
-    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)  # pixel coordinates, each (v1 - v0, u1 - u0)
+    return _backproject_pixels(depth, K, slice(v0, v1), slice(u0, u1))
+
+
+def _backproject_pixels(depth: np.ndarray, K: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
+    """The pixels ``depth[rows, cols]`` (slices, a step allowed) lifted to the camera frame, (h, w, 3)."""
+    crop = depth[rows, cols]
+    v, u = np.mgrid[rows, cols].astype(np.float64)  # pixel coordinates, each (h, w)
     x = (u - K[0, 2]) / K[0, 0] * crop
     y = (v - K[1, 2]) / K[1, 1] * crop
     return np.stack([x, y, crop], axis=-1)
@@ -53,27 +58,37 @@ def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
     jumps by more than ``max_rel_jump`` times the pixel's depth (an object silhouette), and on the border.
     """
     d, K = _check_depth_k(depth, K, "estimate_normals")
-    P = _backproject_image(d, K)  # (H, W, 3)
-    normals = np.zeros_like(P)
+    normals = np.zeros(d.shape + (3,))
     if d.shape[0] < 3 or d.shape[1] < 3:
         return normals
-    c = d[1:-1, 1:-1]
-    left, right, up, down = d[1:-1, :-2], d[1:-1, 2:], d[:-2, 1:-1], d[2:, 1:-1]
+    normals[1:-1, 1:-1] = _normals_at(d, K, slice(1, d.shape[0] - 1), slice(1, d.shape[1] - 1), max_rel_jump)
+    return normals
+
+
+def _normals_at(d: np.ndarray, K: np.ndarray, rows: slice, cols: slice, max_rel_jump: float) -> np.ndarray:
+    """:func:`estimate_normals` at the pixels ``d[rows, cols]`` (slices, a step allowed, none on the border of
+    ``d`` (H, W) float64): (h, w, 3), from the 3D points of each pixel's four neighbours."""
+    def shifted(dv: int, du: int):  # the pixels one step off the wanted ones: their depths and 3D points
+        r = slice(rows.start + dv, rows.stop + dv, rows.step)
+        c = slice(cols.start + du, cols.stop + du, cols.step)
+        return d[r, c], _backproject_pixels(d, K, r, c)
+
+    (c, P), (left, P_left), (right, P_right), (up, P_up), (down, P_down) = (
+        shifted(0, 0), shifted(0, -1), shifted(0, 1), shifted(-1, 0), shifted(1, 0))
     ok = (c > 0) & (left > 0) & (right > 0) & (up > 0) & (down > 0)
     tol = max_rel_jump * c
     for nb in (left, right, up, down):
         ok &= np.abs(nb - c) <= tol
-    du = P[1:-1, 2:] - P[1:-1, :-2]  # (H-2, W-2, 3) along image x
-    dv = P[2:, 1:-1] - P[:-2, 1:-1]  # along image y (down)
+    du = P_right - P_left  # along image x
+    dv = P_down - P_up  # along image y (down)
     n = np.cross(dv, du)  # dv x du points towards the camera for a surface facing it
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
     ok &= norm[..., 0] > 0
     n = np.where(ok[..., None], n / np.maximum(norm, 1e-30), 0.0)
     # a normal must face the camera: n . p < 0 (flip the rare ones that do not)
-    flip = np.sum(n * P[1:-1, 1:-1], axis=-1) > 0
+    flip = np.sum(n * P, axis=-1) > 0
     n[flip] *= -1
-    normals[1:-1, 1:-1] = n
-    return normals
+    return n
 
 
 # ------------------------------------------------------------------------------------- the model's box
@@ -106,31 +121,35 @@ def _box_pixel_rect(R, t, centre, half, K, shape):
 
 
 # ------------------------------------------------------------------------------------- observed points
-def _image_normals(d: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """The normals (H, W, 3) of the whole depth image ``d`` as :func:`_observed_points` computes them for a crop
-    (from the depth rounded to float32): one image's detections and yaw turns then share one computation."""
-    return estimate_normals(d.astype(np.float32), K)
-
-
-def _crop_normals(d: np.ndarray, K: np.ndarray, rect) -> np.ndarray:
-    """The normals (h, w, 3) of the pixel rectangle ``rect`` = ``(v0, v1, u0, u1)`` of ``d``, from the rectangle
-    grown by one pixel (a normal needs its neighbours): the same values as :func:`_image_normals` there."""
+def _sampled_normals(d: np.ndarray, K: np.ndarray, rect, step: int) -> np.ndarray:
+    """The normals (h, w, 3) of every ``step``-th pixel of the rectangle ``rect`` = ``(v0, v1, u0, u1)`` of the
+    depth ``d``: :func:`estimate_normals` of the rectangle grown by one pixel (a normal needs its neighbours) with
+    the depth as float32, evaluated at those pixels only (zero where the grown rectangle has its border)."""
     v0, v1, u0, u1 = rect
     pv0, pv1, pu0, pu1 = max(v0 - 1, 0), min(v1 + 1, d.shape[0]), max(u0 - 1, 0), min(u1 + 1, d.shape[1])
     K_pad = K.copy()
     K_pad[0, 2] -= pu0
     K_pad[1, 2] -= pv0
-    return estimate_normals(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+    pad, K_pad = _check_depth_k(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad, "estimate_normals")
+    vs = np.arange(v0 - pv0, v1 - pv0, step)  # the wanted pixels in the grown rectangle
+    us = np.arange(u0 - pu0, u1 - pu0, step)
+    iv = np.flatnonzero((vs >= 1) & (vs <= pad.shape[0] - 2))  # those off its border (a run of them)
+    iu = np.flatnonzero((us >= 1) & (us <= pad.shape[1] - 2))
+    normals = np.zeros((len(vs), len(us), 3))
+    if len(iv) and len(iu):
+        rows, cols = slice(vs[iv[0]], vs[iv[-1]] + 1, step), slice(us[iu[0]], us[iu[-1]] + 1, step)
+        normals[iv[0]:iv[-1] + 1, iu[0]:iu[-1] + 1] = _normals_at(pad, K_pad, rows, cols, 0.05)
+    return normals
 
 
 def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist: float,
-                     any_yaw: bool = False, normals: np.ndarray | None = None):
+                     any_yaw: bool = False):
     """The observed points of the depth image that may belong to the posed model, with their normals.
 
     Back-projects the valid pixels of the rectangle the model's box (scaled by ``crop_margin``, grown by
     ``max_corr_dist``; with ``any_yaw`` widened in x and z so that it holds the box turned by any angle about
-    its up axis) covers in the image, at most about 8000 of them, and keeps those inside that box. The normals
-    come from ``normals`` (H, W, 3), the image's :func:`_image_normals`, when given, else from the rectangle.
+    its up axis) covers in the image, at most about 8000 of them (every ``step``-th pixel of a larger one; only
+    those get normals), and keeps those inside that box.
     Returns ``(Q (n, 3), N (n, 3), pixel step, box centre, box half extents)``, or None (fewer than 6 points).
     """
     # the box grown by crop_margin and by max_corr_dist: an observed point farther than that from the box
@@ -142,11 +161,10 @@ def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist:
     v0, v1, u0, u1 = _box_pixel_rect(R, t, centre, half, K, d.shape)
     if v1 <= v0 or u1 <= u0:
         return None
-    pts = _backproject_image(d, K, (v0, v1, u0, u1))  # (h, w, 3) the crop in the camera frame
-    nrm = _crop_normals(d, K, (v0, v1, u0, u1)) if normals is None else normals[v0:v1, u0:u1]
-    keep = valid[v0:v1, u0:u1] & (np.linalg.norm(nrm, axis=-1) > 0)
-    step = max(1, int(np.ceil(np.sqrt(keep.size / 8000.0))))  # at most ~8000 pixels, whatever the resolution
-    keep, pts, nrm = keep[::step, ::step], pts[::step, ::step], nrm[::step, ::step]
+    step = max(1, int(np.ceil(np.sqrt((v1 - v0) * (u1 - u0) / 8000.0))))  # at most ~8000 pixels, any resolution
+    pts = _backproject_pixels(d, K, slice(v0, v1, step), slice(u0, u1, step))  # (h, w, 3) camera frame
+    nrm = _sampled_normals(d, K, (v0, v1, u0, u1), step)
+    keep = valid[v0:v1:step, u0:u1:step] & (np.linalg.norm(nrm, axis=-1) > 0)
     Q, N = pts[keep], nrm[keep]  # (n, 3) each
     Q_in = _inside_box(Q, R, t, centre, half)
     Q, N = Q[Q_in], N[Q_in]

@@ -2,8 +2,9 @@
 
 :func:`refine_pose` runs steps 1 to 6 of the package docstring (:mod:`csnap_lib.refine`) and returns a
 :class:`RefineResult`. The building blocks are here too: the model points the camera sees (a coarse z-buffer
-and the observed depth as occluder), the canonical cloud's normals, the robust pose score that keeps the result
-never worse than the input (:func:`_pose_cost`, also the yaw search's), and the small rotation helpers.
+and the observed depth as occluder), the canonical cloud's normals (:class:`_Model`), the robust pose score that
+keeps the result never worse than the input (:func:`_pose_terms`, for many poses at once in the yaw search), and
+the small rotation helpers.
 
 Paper vs. code: the paper (Sec. IV) names "a standard point-to-plane iterative pose refinement" and gives no
 details; the official code does not contain it. The choices here (visibility, normal-compatible pairs, a
@@ -77,15 +78,15 @@ def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, 
     return out
 
 
-_NORMALS_CACHE: dict = {}  # the last few clouds' normals: yaw_search refines one cloud from several starts
+_NORMALS_CACHE: dict = {}  # the last few clouds' normals: a notebook refines one cloud several times
 
 
 def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
     """Unoriented unit normals (P, 3) of a point cloud (the least-variance direction of each point's k-NN)
     and the cloud's noise level: the median RMS distance of a neighbourhood from its best-fit plane.
 
-    The result (read-only) is remembered for the last 8 clouds, keyed by their bytes (about 25 ms per 1024-point
-    cloud on 2 cores, several times per object in :func:`yaw_search`)."""
+    The result (read-only) is remembered for the last 8 clouds, keyed by their bytes (about 5 to 25 ms per
+    1024-point cloud on 2 cores; :func:`refine_pose` and :func:`yaw_search` of one cloud need it again)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     key = (points.shape, int(k), hashlib.blake2b(points.tobytes(), digest_size=16).digest())
     if key in _NORMALS_CACHE:
@@ -121,7 +122,10 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
 
 def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.ndarray:
     """``R`` turned back along the geodesic to ``R_ref`` so that it is at most ``max_angle`` (rad) away."""
-    w = Rotation.from_matrix(R @ R_ref.T).as_rotvec()  # axis-angle of the turn from R_ref to R
+    turn = R @ R_ref.T
+    if (np.trace(turn) - 1.0) / 2.0 > np.cos(max_angle) + 1e-9:  # cos of the turn's angle: clearly inside the cap
+        return R
+    w = Rotation.from_matrix(turn).as_rotvec()  # axis-angle of the turn from R_ref to R
     angle = float(np.linalg.norm(w))
     if angle <= max_angle:
         return R
@@ -129,11 +133,31 @@ def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.nd
 
 
 # -------------------------------------------------------------------------------------- the pose score
-def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_tol: float) -> float:
-    """The share of the posed model points ``X`` (P, 3) that float in space the camera sees through: the
+@dataclass(frozen=True, eq=False)
+class _Model:
+    """The canonical cloud at its metric scale and what every pose of it needs (built once per detection)."""
+
+    P: np.ndarray  # (P, 3) canonical model cloud
+    s: float  # metric scale (m)
+    sP: np.ndarray  # (P, 3) s * P: the cloud in metres, object frame
+    Nm: np.ndarray  # (P, 3) its unoriented normals (:func:`_cloud_normals`)
+    noise: float  # the cloud's noise level (canonical units)
+    tree: cKDTree  # over sP: any pose's nearest model points, found in the object frame
+
+
+def _model(P: np.ndarray, s: float) -> _Model:
+    """The :class:`_Model` of the canonical cloud ``P`` (P, 3) at scale ``s`` (m)."""
+    Nm, noise = _cloud_normals(P)
+    sP = s * P
+    return _Model(P, float(s), sP, Nm, noise, cKDTree(sP))
+
+
+def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_tol: float) -> np.ndarray:
+    """The share of the posed model points ``X`` (..., P, 3) that float in space the camera sees through: the
     nearest observed surface at their pixel and its 8 neighbours lies more than ``free_space_tol`` (m) behind
-    them. The neighbours count so that a point on the model's silhouette, whose pixel rounds onto the
-    background, does not."""
+    them; one share per pose (the leading axes). The neighbours count so that a point on the model's
+    silhouette, whose pixel rounds onto the background, does not."""
+    shape, X = X.shape[:-1], X.reshape(-1, 3)
     z = np.maximum(X[:, 2], 1e-6)
     u = np.round(X[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
     v = np.round(X[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
@@ -148,39 +172,42 @@ def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_
             closest = np.minimum(closest, np.where(z_nb > 0, z_nb, np.inf))
     seen[inside] = closest
     floating = np.isfinite(seen) & (seen > X[:, 2] + free_space_tol)
-    return float(floating.mean())
+    return floating.reshape(shape).mean(axis=-1)
 
 
-def _pose_cost(P, Nm, s, R, t, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
-               depth=None, K=None, free_space_weight: float = 0.0, free_space_tol: float = 0.02,
-               per_point: bool = False):
-    """How badly the posed model ``R (s P) + t`` (normals ``Nm``) explains the observed points ``Qc`` (normals
-    ``Nc``): the mean truncated Huber point-to-plane residual of every observed point to its nearest model
-    point with a compatible normal. The observed set is fixed, so a pose cannot lower the cost by hiding
-    model points. With ``free_space_weight`` > 0 (needs ``depth`` and ``K``) the share of model points that
-    float in space the camera sees through (the observed depth at their pixel and at its 8 neighbours lies more
-    than ``free_space_tol`` behind them) is added, ``free_space_weight`` times the truncated residual each."""
-    X = (s * P) @ R.T + t  # (P, 3)
-    NX = Nm @ R.T
-    dist, idx = cKDTree(X).query(Qc, k=min(2, len(X)), distance_upper_bound=max_corr_dist)  # (n, 2)
-    if dist.ndim == 1:
-        dist, idx = dist[:, None], idx[:, None]
-    ok = np.isfinite(dist)
-    ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx, len(X) - 1)])) >= normal_cos
-    first = np.argmax(ok, axis=1)
-    has = ok[np.arange(len(Qc)), first]
-    j = idx[np.arange(len(Qc)), first][has]
-    r = np.einsum("ij,ij->i", Nc[has], X[j] - Qc[has])
+def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
+                depth=None, K=None, free_space_weight: float = 0.0, free_space_tol: float = 0.02):
+    """How badly each of T posed models ``R (s P) + t`` (``Rs`` (T, 3, 3), ``ts`` (T, 3)) explains the observed
+    points ``Qc`` (n, 3) (normals ``Nc``). Returns ``(each, free)``: ``each`` (T, n) the truncated Huber
+    point-to-plane residual of every observed point to its nearest model point with a compatible normal (of the 2
+    nearest within ``max_corr_dist``), ``free`` (T,) a free-space term. The observed set is fixed, so a pose
+    cannot lower its cost by hiding model points. With ``free_space_weight`` > 0 (needs ``depth`` and ``K``)
+    ``free`` is the share of model points that float in space the camera sees through (:func:`_floating_share`)
+    times ``free_space_weight`` times the truncated residual; else 0. The nearest model points of all T poses
+    come from one query of the model's tree (built once): an observed point ``q`` is looked up in the object
+    frame, at ``R^T (q - t)``, where its distances to the model points are the same as in the camera frame."""
+    Rs, ts = np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3), np.asarray(ts, dtype=np.float64).reshape(-1, 3)
+    local = np.matmul(Qc[None] - ts[:, None, :], Rs)  # (T, n, 3) the observed points in each pose's object frame
+    dist, idx = model.tree.query(local.reshape(-1, 3), k=min(2, len(model.sP)),
+                                 distance_upper_bound=max_corr_dist)
+    dist, idx = dist.reshape(len(Rs), len(Qc), -1), idx.reshape(len(Rs), len(Qc), -1)  # (T, n, 2)
     truncated = float(_huber(np.array(max_corr_dist), huber))
-    each = np.full(len(Qc), truncated)
-    each[has] = np.minimum(_huber(r, huber), truncated)
-    cost = float(each.mean())
-    free = 0.0
+    each = np.full((len(Rs), len(Qc)), truncated)
+    X = np.stack([model.sP @ R.T + t for R, t in zip(Rs, ts, strict=True)])  # (T, P, 3) the posed model points
+    rows = np.arange(len(Qc))
+    for i, R in enumerate(Rs):
+        NX = model.Nm @ R.T  # (P, 3) the model normals in the camera frame
+        ok = np.isfinite(dist[i])
+        ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx[i], len(NX) - 1)])) >= normal_cos
+        first = np.argmax(ok, axis=1)
+        has = ok[rows, first]
+        j = idx[i][rows, first][has]
+        r = np.einsum("ij,ij->i", Nc[has], X[i][j] - Qc[has])
+        each[i, has] = np.minimum(_huber(r, huber), truncated)
+    free = np.zeros(len(Rs))
     if free_space_weight > 0:
         free = free_space_weight * truncated * _floating_share(X, depth, K, free_space_tol)
-    if per_point:
-        return each, free
-    return cost + free
+    return each, free
 
 
 # --------------------------------------------------------------------------------------------- the ICP
@@ -223,9 +250,7 @@ class _IcpProblem:
     """What every step of one :func:`refine_pose` call needs: the model, the observed points and the
     thresholds derived from both."""
 
-    P: np.ndarray  # (P, 3) canonical model cloud
-    Nm: np.ndarray  # (P, 3) its unoriented normals, canonical frame
-    s: float  # metric scale (m)
+    model: _Model  # the canonical cloud, its scale, normals and tree
     d: np.ndarray  # (H, W) depth (m)
     K: np.ndarray  # (3, 3)
     Q: np.ndarray  # (n, 3) observed points, camera frame
@@ -241,27 +266,27 @@ class _IcpProblem:
     normal_cos: float = 0.8  # a pair's normals may differ by at most ~37 degrees (rejects e.g. side face vs table)
 
 
-def _icp_problem(P, s, d, K, Q, N, step, max_corr_dist: float, huber: float) -> _IcpProblem:
-    """The :class:`_IcpProblem` of model ``P`` at scale ``s`` against the observed points ``Q`` (normals ``N``),
-    sampled from the depth ``d`` every ``step`` pixels."""
-    Nm, noise = _cloud_normals(P)  # (P, 3) model normals (canonical frame, unoriented), noise level
+def _icp_problem(model: _Model, d, K, Q, N, step, max_corr_dist: float, huber: float) -> _IcpProblem:
+    """The :class:`_IcpProblem` of ``model`` against the observed points ``Q`` (normals ``N``), sampled from the
+    depth ``d`` every ``step`` pixels."""
+    s = model.s
     # z-buffer: a point is visible within 15 % of the object size of its cell's front (a cell is several
     # pixels wide, so an oblique face spans some depth in it), more for a noisy cloud (else only the points
     # that the noise pushed towards the camera would count, biasing the depth)
-    thickness = s * max(0.15, 10.0 * noise)
+    thickness = s * max(0.15, 10.0 * model.noise)
     occl_tol = max(3.0 * max_corr_dist, 0.1 * s)  # an observed surface this much in front hides the point
     pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
     gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
     stride = max(1, len(Q) // 800)  # the cost needs a fixed sample of the observed points, not all of them
-    return _IcpProblem(P, Nm, s, d, K, Q, N, cKDTree(Q), Q[::stride], N[::stride], thickness, occl_tol,
-                       gate_floor, max_corr_dist, huber)
+    return _IcpProblem(model, d, K, Q, N, cKDTree(Q), Q[::stride], N[::stride], thickness, occl_tol, gate_floor,
+                       max_corr_dist, huber)
 
 
 def _posed(pb: _IcpProblem, Rm, tm):
     """Visible posed model points (n, 3) and their normals (n, 3)."""
-    X = (pb.s * pb.P) @ Rm.T + tm  # (P, 3)
+    X = pb.model.sP @ Rm.T + tm  # (P, 3)
     vis = _visible(X, pb.K, pb.d, pb.thickness, pb.occl_tol)
-    return X[vis], pb.Nm[vis] @ Rm.T
+    return X[vis], pb.model.Nm[vis] @ Rm.T
 
 
 def _pairs(pb: _IcpProblem, X, NX, gate):
@@ -277,8 +302,10 @@ def _pairs(pb: _IcpProblem, X, NX, gate):
 
 
 def _cost(pb: _IcpProblem, Rm, tm) -> float:
-    """The pose's score (:func:`_pose_cost` on the fixed sample of observed points): lower explains more."""
-    return _pose_cost(pb.P, pb.Nm, pb.s, Rm, tm, pb.Qc, pb.Nc, pb.max_corr_dist, pb.huber, pb.normal_cos)
+    """The pose's score, the mean of its :func:`_pose_terms` on the fixed sample of observed points: lower
+    explains more."""
+    each, _ = _pose_terms(pb.model, Rm[None], tm[None], pb.Qc, pb.Nc, pb.max_corr_dist, pb.huber, pb.normal_cos)
+    return float(each[0].mean())
 
 
 def _stats(pb: _IcpProblem, Rm, tm):
@@ -349,6 +376,56 @@ def _icp_iterations(pb: _IcpProblem, R0, t0, cost0: float, iterations: int, max_
     return best, Rk, tk, cost_k, converged
 
 
+@dataclass(frozen=True, eq=False)
+class _PoseFit:
+    """One ICP run before its statistics (:func:`_refine_result` adds them): the problem (None: too few observed
+    points), the start and the returned pose."""
+
+    pb: _IcpProblem | None
+    R0: np.ndarray  # (3, 3) start
+    t0: np.ndarray  # (3,)
+    R: np.ndarray  # (3, 3) returned pose (the start unless accepted)
+    t: np.ndarray  # (3,)
+    converged: bool
+    accepted: bool
+
+
+def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
+              max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
+              exclude_mask=None, history: list | None = None, model: _Model | None = None) -> _PoseFit:
+    """:func:`refine_pose` (the same arguments and defaults) up to its statistics, which :func:`_refine_result`
+    adds. :func:`~.yaw.yaw_search`, which refines one cloud from several starts, passes its ``model``
+    (:func:`_model`, of ``points_canon`` at ``s``) so that it is built once."""
+    P, R0, t0, s, d, K, valid = _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
+                                                   max_corr_dist, huber, max_rotation_deg, exclude_mask)
+    # 1. observed points in the enlarged predicted box, with normals from the depth image
+    observed = _observed_points(P, R0, t0, s, d, K, valid, crop_margin, max_corr_dist)
+    if observed is None:
+        return _PoseFit(None, R0, t0, R0, t0, False, False)
+    Q, N, step = observed[:3]
+    pb = _icp_problem(model if model is not None else _model(P, s), d, K, Q, N, step, max_corr_dist, huber)
+
+    cost0 = _cost(pb, R0, t0)
+    if history is not None:
+        history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
+    best, Rk, tk, cost_k, converged = _icp_iterations(pb, R0, t0, cost0, iterations, max_rotation_deg, history)
+
+    cost, Rb, tb = best
+    if iterations and cost_k < cost0 and cost_k <= 1.05 * cost:
+        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
+        cost, Rb, tb = cost_k, Rk, tk
+    return _PoseFit(pb, R0, t0, Rb, tb, converged, bool(cost < cost0))
+
+
+def _refine_result(fit: _PoseFit) -> RefineResult:
+    """The :class:`RefineResult` of an ICP run: its pose, with the inlier statistics at the start and the end."""
+    if fit.pb is None:
+        return RefineResult(fit.R0.copy(), fit.t0.copy(), 0, float("nan"), float("nan"), False, False)
+    n0, rmse0 = _stats(fit.pb, fit.R0, fit.t0)
+    n_in, rmse = _stats(fit.pb, fit.R, fit.t) if fit.accepted else (n0, rmse0)
+    return RefineResult(fit.R.copy(), fit.t.copy(), n_in, rmse0, rmse, fit.converged, fit.accepted)
+
+
 def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
                 max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
                 exclude_mask=None, history: list | None = None) -> RefineResult:
@@ -367,26 +444,7 @@ def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_m
     with NaN RMSEs. Pass a list as ``history`` to receive one dict per pose evaluated (``R``, ``t``, ``cost``,
     ``n_pairs``, ``gate``), the input pose first, e.g. to plot the cost per iteration.
     """
-    P, R0, t0, s, d, K, valid = _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
-                                                   max_corr_dist, huber, max_rotation_deg, exclude_mask)
-    # 1. observed points in the enlarged predicted box, with normals from the depth image
-    unchanged = RefineResult(R0.copy(), t0.copy(), 0, float("nan"), float("nan"), False, False)
-    observed = _observed_points(P, R0, t0, s, d, K, valid, crop_margin, max_corr_dist)
-    if observed is None:
-        return unchanged
-    Q, N, step, centre, half = observed
-    pb = _icp_problem(P, s, d, K, Q, N, step, max_corr_dist, huber)
-
-    cost0 = _cost(pb, R0, t0)
-    if history is not None:
-        history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
-    best, Rk, tk, cost_k, converged = _icp_iterations(pb, R0, t0, cost0, iterations, max_rotation_deg, history)
-
-    cost, Rb, tb = best
-    if iterations and cost_k < cost0 and cost_k <= 1.05 * cost:
-        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
-        cost, Rb, tb = cost_k, Rk, tk
-    accepted = cost < cost0
-    n0, rmse0 = _stats(pb, R0, t0)
-    n_in, rmse = _stats(pb, Rb, tb) if accepted else (n0, rmse0)
-    return RefineResult(Rb.copy(), tb.copy(), n_in, rmse0, rmse, converged, bool(accepted))
+    fit = _fit_pose(points_canon, R, t, s, depth, K, iterations=iterations, crop_margin=crop_margin,
+                    max_corr_dist=max_corr_dist, huber=huber, max_rotation_deg=max_rotation_deg,
+                    exclude_mask=exclude_mask, history=history)
+    return _refine_result(fit)

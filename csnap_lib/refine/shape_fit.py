@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from .. import geometry
 from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k
@@ -182,12 +183,20 @@ def _shape_batch(fn, dev, dt, obs, idx, Rs, ts, ss, d, Kc, trunc, free_space_wei
                        free_space_tol)
 
 
-def _data_cost(b: _ShapeBatch, zz: torch.Tensor, rr: torch.Tensor) -> torch.Tensor:
-    """Each object's data cost (J,) at codes ``zz`` (J, L) and log-scales ``rr`` (J,): the truncated
-    observed-to-model term plus the free-space term (see :func:`fit_shape`)."""
-    X = _decode(b.fn, zz, b.dev, b.dt) * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
+def _nearest(q: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """For every point of ``q`` (J, n, 3) the index (J, n) of its nearest point of ``X`` (J, P, 3), object by
+    object (a k-d tree over each object's P points: far less work than the (n, P) distance matrix)."""
+    q_np, X_np = q.numpy(), X.detach().numpy()
+    return torch.from_numpy(np.stack([cKDTree(X_np[j]).query(q_np[j])[1] for j in range(len(X_np))]))
+
+
+def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor) -> torch.Tensor:
+    """Each object's data cost (J,) at the decoded ``points`` (J, P, 3) (of the codes being fitted) and the
+    log-scales ``rr`` (J,): the truncated observed-to-model term plus the free-space term (see
+    :func:`fit_shape`)."""
+    X = points * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
     with torch.no_grad():  # the nearest decoded point of each observed one; the gradient flows through it alone
-        nearest = torch.cdist(b.q, X).argmin(dim=2)  # (J, n)
+        nearest = _nearest(b.q, X)  # (J, n)
     near = (b.q - torch.gather(X, 1, nearest[..., None].expand(-1, -1, 3))).norm(dim=2)  # (J, n)
     cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
     if b.free_space_weight > 0:
@@ -207,16 +216,18 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
               fit_scale: bool, lim: float):
     """``iterations`` Adam steps on the codes (from ``zt0`` (J, L)) and, with ``fit_scale``, the log-scales
     (kept within ``+-lim``). Returns ``(codes (J, L), log-scales (J,), data cost before (J,), after (J,),
-    decoded points (J, P, 3) numpy)``."""
+    decoded points (J, P, 3) numpy)``. One decoder call per step (the cost before is the first step's)."""
     z = zt0.clone().requires_grad_(True)
     rho = torch.zeros(len(zt0), requires_grad=bool(fit_scale))
     opt = torch.optim.Adam([z, rho] if fit_scale else [z], lr=float(lr))
-    with torch.no_grad():
-        before = _data_cost(b, zt0, torch.zeros(len(zt0)))
+    before = None
     with torch.enable_grad():
         for _ in range(int(iterations)):
+            data = _data_cost(b, _decode(b.fn, z, b.dev, b.dt), rho)
+            if before is None:  # the first step starts at the input codes and scales
+                before = data.detach()
             # the sum: each object's gradient is its own cost's (Adam scales each element by itself)
-            loss = (_data_cost(b, z, rho) + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
+            loss = (data + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
             grads = torch.autograd.grad(loss, [z, rho] if fit_scale else [z])  # the decoder's own grads untouched
             z.grad = grads[0]
             if fit_scale:
@@ -226,9 +237,9 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
                 with torch.no_grad():
                     rho.clamp_(-lim, lim)
     with torch.no_grad():
-        after = _data_cost(b, z, rho)
-        pts = _decode(b.fn, z, b.dev, b.dt).numpy()
-    return z, rho, before, after, pts
+        pts = _decode(b.fn, z, b.dev, b.dt)
+        after = _data_cost(b, pts, rho)
+    return z, rho, (after if before is None else before), after, pts.numpy()
 
 
 def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 30, lr: float = 0.02,
@@ -240,9 +251,9 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     works per element, and each object's cost depends on its own code and scale only); one batch shares the
     decoder's calls, which is faster than one fit at a time (``python -m csnap_lib.bench --only refine``
     measures both; see docs/experiments.md, "Shape fitted to the depth"). Returns B :class:`ShapeFitResult` s in
-    order. The gradient is taken through each observed point's
-    nearest decoded point alone, found without gradient: the same gradient as through the full distance
-    matrix's minimum, for about half the time. With ``unit_diagonal`` an accepted fit's points are scaled to unit
+    order. The gradient is taken through each observed point's nearest decoded point alone, found without
+    gradient (a k-d tree per object, :func:`_nearest`): the same gradient as through the full distance matrix's
+    minimum, for a fraction of the time. With ``unit_diagonal`` an accepted fit's points are scaled to unit
     bounding-box diagonal (the canonical convention, as ``Predictor(unit_diagonal=True)`` does) and the factor
     folded into its ``s``, so that the posed cloud stays the one fitted."""
     fn = _decoder_fn(decoder)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import geometry
 from .depth import _check_depth_k, _observed_points
-from .icp import RefineResult, _cloud_normals, _huber, _pose_cost, refine_pose
+from .icp import RefineResult, _fit_pose, _huber, _Model, _model, _pose_terms, _refine_result
 
 # the classes without a symmetry about the up axis: camera, laptop, mug
 YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
@@ -30,9 +30,7 @@ class _TurnScorer:
     """What scoring a turned pose needs: the model, a fixed sample of the observed points around every turn,
     the depth for the free-space term and the thresholds."""
 
-    P: np.ndarray  # (P, 3) canonical model cloud
-    Nm: np.ndarray  # (P, 3) its unoriented normals
-    s: float  # metric scale (m)
+    model: _Model  # the canonical cloud, its scale, normals and tree
     Qc: np.ndarray  # (n, 3) observed points (camera frame), a fixed sample
     Nc: np.ndarray  # (n, 3) their normals
     d: np.ndarray  # (H, W) depth (m)
@@ -51,34 +49,33 @@ def _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight) -> None
                          f"{free_space_weight}")
 
 
-def _turn_scorer(P, base: RefineResult, s, d, Kc, exclude_mask, free_space_weight, kwargs) -> _TurnScorer | None:
-    """The :class:`_TurnScorer` of model ``P`` around the refined pose ``base``: the observed points in the box
+def _turn_scorer(model: _Model, base: RefineResult, d, Kc, exclude_mask, free_space_weight,
+                 kwargs) -> _TurnScorer | None:
+    """The :class:`_TurnScorer` of ``model`` around the refined pose ``base``: the observed points in the box
     widened to hold every turn (``kwargs`` are :func:`refine_pose`'s), or None with fewer than 20 of them."""
     valid = d > 0
     if exclude_mask is not None:
         valid &= ~np.asarray(exclude_mask, dtype=bool)
     max_corr_dist = float(kwargs.get("max_corr_dist", 0.02))
     huber = float(kwargs.get("huber", 0.005))
-    observed = _observed_points(P, base.R, base.t, float(s), d, Kc, valid, float(kwargs.get("crop_margin", 1.2)),
-                                max_corr_dist, any_yaw=True)
+    observed = _observed_points(model.P, base.R, base.t, model.s, d, Kc, valid,
+                                float(kwargs.get("crop_margin", 1.2)), max_corr_dist, any_yaw=True)
     if observed is None or len(observed[0]) < 20:
         return None
     Q, N = observed[:2]
     stride = max(1, len(Q) // 800)
-    Nm, _ = _cloud_normals(P)
-    return _TurnScorer(P, Nm, float(s), Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
+    return _TurnScorer(model, Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
 
 
-def _turn_terms(sc: _TurnScorer, Rm, tm):
-    """The pose's per-observed-point residuals (n,) and its free-space term (:func:`_pose_cost`)."""
-    return _pose_cost(sc.P, sc.Nm, sc.s, Rm, tm, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.d, K=sc.K,
-                      free_space_weight=sc.free_space_weight, per_point=True)
+def _turn_terms(sc: _TurnScorer, Rs, ts):
+    """The per-observed-point residuals (T, n) and the free-space terms (T,) of T poses (:func:`_pose_terms`)."""
+    return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.d, K=sc.K,
+                       free_space_weight=sc.free_space_weight)
 
 
-def _turn_score(each_free, informative: np.ndarray) -> float:
-    """A pose's score from its :func:`_turn_terms`: the mean residual of the ``informative`` observed points
-    plus the free-space term."""
-    each, free = each_free
+def _turn_score(each: np.ndarray, free: float, informative: np.ndarray) -> float:
+    """A pose's score from its :func:`_turn_terms` (``each`` (n,), ``free``): the mean residual of the
+    ``informative`` observed points plus the free-space term."""
     return float(each[informative].mean()) + free
 
 
@@ -91,7 +88,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     (the course network learns the up axis of every class long before the yaw of the asymmetric ones). This
     step, the course's addition to CenterSnap-R, first refines the pose as predicted, then scores the model
     turned about its canonical y axis by ``360 / n_hypotheses`` degree steps against the depth around it
-    (:func:`_pose_cost` on a set of observed points that covers every turn, plus ``free_space_weight`` times
+    (:func:`_pose_terms` on a set of observed points that covers every turn, plus ``free_space_weight`` times
     the share of model points that float in front of the observed surface), refines the ``candidates``
     best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
     one only when its score is below ``margin`` times the unturned one's. ``kwargs`` go to :func:`refine_pose`
@@ -103,12 +100,14 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     docs/experiments.md, "Yaw search" and "Rotation read up first; five yaw candidates").
     """
     _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight)
-    base = refine_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
+    base_fit = _fit_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
+    base = _refine_result(base_fit)
     if int(n_hypotheses) == 1 or int(candidates) == 0:
         return base
     P = np.asarray(points_canon, dtype=np.float64)
+    model = base_fit.pb.model if base_fit.pb is not None else _model(P, float(s))
     d, Kc = _check_depth_k(depth, K, "yaw_search")
-    scorer = _turn_scorer(P, base, s, d, Kc, exclude_mask, free_space_weight, kwargs)
+    scorer = _turn_scorer(model, base, d, Kc, exclude_mask, free_space_weight, kwargs)
     if scorer is None:
         return base
 
@@ -117,25 +116,27 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     # fit the wrong orientation
     R_in = geometry.svd_plus(np.asarray(R, dtype=np.float64))
     t_in = np.asarray(t, dtype=np.float64).reshape(3)
-    turned = [R_in @ geometry.rot_y(a) for a in angles]
-    coarse = [_turn_terms(scorer, Rm, t_in) for Rm in turned]
+    turned = np.stack([R_in @ geometry.rot_y(a) for a in angles])  # (T, 3, 3)
+    each, free = _turn_terms(scorer, turned, np.broadcast_to(t_in, (len(turned), 3)))  # (T, n), (T,)
     # only the observed points that some turn explains tell the turns apart (the table and the neighbours
     # inside the widened box are unexplained by all of them and would only dilute the comparison)
     truncated = float(_huber(np.array(scorer.max_corr_dist), scorer.huber))
-    informative = np.any(np.stack([each for each, _ in coarse]) < truncated, axis=0)
+    informative = np.any(each < truncated, axis=0)
     if informative.sum() < 20:
         return base
 
-    order = np.argsort([_turn_score(c, informative) for c in coarse], kind="stable")
+    order = np.argsort([_turn_score(e, f, informative) for e, f in zip(each, free, strict=True)], kind="stable")
     picks = [int(k) for k in order if k != 0][:int(candidates)]
-    best_score, best = _turn_score(_turn_terms(scorer, base.R, base.t), informative), base
-    unturned = best_score
-    for k in picks:
-        res = refine_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, **kwargs)
-        sc = _turn_score(_turn_terms(scorer, res.R, res.t), informative)
+    fits = [_fit_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, model=model, **kwargs)
+            for k in picks]  # the turns' ICP, their statistics left for the chosen one
+    each, free = _turn_terms(scorer, [base.R] + [f.R for f in fits], [base.t] + [f.t for f in fits])
+    best_score = unturned = _turn_score(each[0], free[0], informative)
+    best = None
+    for i in range(len(picks)):
+        sc = _turn_score(each[i + 1], free[i + 1], informative)
         if sc < best_score:
-            best_score, best = sc, dataclasses.replace(res, rmse_before=base.rmse_before, accepted=True,
-                                                       yaw_turn_deg=float(np.degrees(angles[k])))
-    if best is not base and best_score < margin * unturned:
-        return best
+            best_score, best = sc, i
+    if best is not None and best_score < margin * unturned:
+        return dataclasses.replace(_refine_result(fits[best]), rmse_before=base.rmse_before, accepted=True,
+                                   yaw_turn_deg=float(np.degrees(angles[picks[best]])))
     return base
