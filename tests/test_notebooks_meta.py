@@ -7,6 +7,7 @@ check that could never fail would be caught.
 
 from __future__ import annotations
 
+import ast
 import json
 import re
 from pathlib import Path
@@ -221,6 +222,49 @@ def path_problems(nb) -> list[str]:
     return problems
 
 
+def _top_level_nodes(tree):
+    """The nodes a cell runs when it runs: everything outside function bodies and lambdas."""
+    stack = list(tree.body)
+    while stack:
+        node = stack.pop()
+        yield node
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            stack.extend(ast.iter_child_nodes(node))
+
+
+def widget_problems(nb) -> list[str]:
+    """No cell writes into an ``ipywidgets.Output`` while the notebook runs (only its callbacks may).
+
+    Why: a headless executor (nbclient, as the tests and nbconvert run notebooks) answers such output on the
+    kernel's shell channel while it waits for the cell's reply, which can stall the cell until its timeout.
+    """
+    trees = []
+    for cell in _cells(nb, "code"):
+        try:
+            trees.append(ast.parse("\n".join(line for line in _source(cell).splitlines()
+                                             if not line.lstrip().startswith(("%", "!")))))
+        except SyntaxError:
+            continue
+    outputs = {t.id for tree in trees for node in ast.walk(tree) if isinstance(node, ast.Assign)
+               and isinstance(node.value, ast.Call) and getattr(node.value.func, "attr", None) == "Output"
+               for t in node.targets if isinstance(t, ast.Name)}
+
+    def writes(node) -> bool:
+        return any(isinstance(n, ast.With) and any(isinstance(i.context_expr, ast.Name) and i.context_expr.id in outputs
+                                                   for i in n.items) for n in ast.walk(node))
+
+    writers = {n.name for tree in trees for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and writes(n)}
+    problems = []
+    for k, tree in enumerate(trees):
+        for node in _top_level_nodes(tree):
+            called = isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in writers
+            if called or (isinstance(node, ast.With) and writes(node)):
+                problems.append(f"code cell {k} writes into an Output widget while the notebook runs "
+                                f"(draw the starting figure directly; fill the Output only in a callback)")
+                break
+    return problems
+
+
 ALL_CHECKS = {
     "skeleton": lambda nb, path: skeleton_problems(nb, path.stem),
     "kernel": lambda nb, path: kernel_problems(nb),
@@ -229,6 +273,7 @@ ALL_CHECKS = {
     "size": lambda nb, path: size_problems(nb, path.stat().st_size),
     "paths": lambda nb, path: path_problems(nb),
     "exercises": lambda nb, path: exercise_problems(nb, path.stem),
+    "widgets": lambda nb, path: widget_problems(nb),
 }
 
 
@@ -294,7 +339,7 @@ def _good_notebook():
 def _all_problems(nb, stem="07_a_title", n_bytes=1000):
     return (skeleton_problems(nb, stem) + kernel_problems(nb) + execution_problems(nb)
             + setup_cell_problems(nb) + size_problems(nb, n_bytes) + path_problems(nb)
-            + exercise_problems(nb, stem))
+            + exercise_problems(nb, stem) + widget_problems(nb))
 
 
 def test_checks_accept_a_good_notebook():
@@ -332,6 +377,9 @@ def test_checks_accept_a_good_notebook():
     (lambda nb: nb["cells"][4].update(source="open('../data_small/x')"), "relative '../' path"),
     (lambda nb: nb["cells"][4]["outputs"].append(_stream("saved to /home/me/x.npz\n")), "absolute path"),
     (lambda nb: nb["cells"][3].update(source="## 1. First\nsee /tmp/x"), "absolute path"),
+    (lambda nb: nb["cells"][4].update(source="out = widgets.Output()\nwith out:\n    print(1)"), "Output widget"),
+    (lambda nb: nb["cells"][4].update(source="out = widgets.Output()\ndef f():\n    with out:\n        print(1)\nf()"),
+     "Output widget"),
 ])
 def test_checks_catch_problems(mutate, expected):
     nb = _good_notebook()

@@ -6,6 +6,8 @@ and the reconstructed point clouds from a second viewpoint (``scene3d.plot_recon
 
 from __future__ import annotations
 
+from functools import partial
+
 import ipywidgets as widgets
 import matplotlib.pyplot as plt
 import numpy as np
@@ -119,16 +121,20 @@ class DetectionExplorer:
         s_thr = widgets.FloatSlider(value=thr, min=0.05, max=0.95, step=0.05, description="peak threshold",
                                     continuous_update=False, readout_format=".2f", style=style)
         b_mode = widgets.ToggleButtons(options=list(self.MODES), value=mode, description="pose", style=style)
-        out = widgets.Output()
-        with out:
-            print("Move a control to redraw; the figure above is the starting setting.")
-
-        def redraw(_=None):
-            with out:
-                out.clear_output(wait=True)
-                self.figure(s_scene.value, s_thr.value, b_mode.value)
-                plt.show()
-
+        hint = widgets.Label("Move a control to redraw; the figure above is the starting setting.")
+        out = widgets.Output()  # written only after a change, never while the notebook itself runs (why: below)
         for w in (s_scene, s_thr, b_mode):
-            w.observe(redraw, names="value")
-        return widgets.VBox([widgets.HBox([s_scene, s_thr]), b_mode, out])
+            w.observe(partial(self._redraw, out, s_scene, s_thr, b_mode), names="value")
+        return widgets.VBox([widgets.HBox([s_scene, s_thr]), b_mode, hint, out])
+
+    def _redraw(self, out, s_scene, s_thr, b_mode, _change=None) -> None:
+        """Redraw :meth:`figure` into ``out`` for the controls' values.
+
+        Why only on a change: capturing into an Output widget while a notebook is executed headless (nbclient,
+        as the tests run it) makes the executor write on the kernel's shell channel while it waits for the
+        cell's reply, which can stall the cell until its timeout.
+        """
+        with out:
+            out.clear_output(wait=True)
+            self.figure(s_scene.value, s_thr.value, b_mode.value)
+            plt.show()
