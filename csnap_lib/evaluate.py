@@ -215,7 +215,8 @@ class _SplitRun:
         self.n_ref += len(dets)
         mv = min_pixels_at(cfg.net.min_visible_pixels, h, w)
         self.direct.append(nocs_result(scene, dets, mv))
-        self.refined.append(nocs_result(scene, ref, mv))
+        if refine_poses:
+            self.refined.append(nocs_result(scene, ref, mv))
         for k, i, _ in match_detections(dets, scene):
             cid, seed = shapes.parse_shape_id(int(scene["shape_ids"][i]))
             true = shapes.make_shape(cid, seed).points  # (2048, 3) canonical ground truth

@@ -533,7 +533,7 @@ class Predictor:
         cls, cls_p = peak_classes(out["semantic"][0], peaks)
         face, face_p = (angles_from_logits(read_vectors(out["facing"][0], peaks)) if "facing" in out
                         else (None, None))
-        R_regressed = R.copy()
+        R_regressed = R.copy() if face is not None else R  # kept for the extras of facing classes
         turned = np.zeros(len(peaks), dtype=bool)  # the confident cameras, laptops and mugs (class docstring)
         if face is not None and self.facing == "combined":
             R, turned = turn_rotations(R, t, cls, face, face_p, self.facing_min_confidence)

@@ -16,6 +16,7 @@ The names notebooks use are importable from ``csnap_lib.train`` itself.
 
 from __future__ import annotations
 
+from .. import weights
 from ..config import Config
 from .autoencoder import (
     latent_codes,
@@ -51,7 +52,6 @@ __all__ = [
     "LOG_EVERY",
     "make_adam",
     "make_loader",
-    "MODELS",
     "NetSamples",
     "network_train_step",
     "quick_pose_figures",
@@ -66,10 +66,6 @@ __all__ = [
     "validate",
 ]
 
-MODELS = ("ae", "net")
-"""What :func:`train_or_load` trains: the shape auto-encoder and the CenterSnap network."""
-
-
 def train_or_load(cfg: Config, what: str = "ae", force: bool = False, progress: bool = True,
                   allow_training: bool | None = None, **kwargs):
     """The trained model ``what`` of preset ``cfg``: weights from ``weights.find``, else train (notebook 04).
@@ -81,7 +77,7 @@ def train_or_load(cfg: Config, what: str = "ae", force: bool = False, progress: 
     """
     if not isinstance(cfg, Config):
         raise ValueError(f"train_or_load: expected a Config (csnap_lib.config.preset(...)), got {type(cfg).__name__}")
-    if what not in MODELS:
-        raise ValueError(f"train_or_load: unknown model {what!r}; expected one of {list(MODELS)}")
+    if what not in weights.KINDS:
+        raise ValueError(f"train_or_load: unknown model {what!r}; expected one of {list(weights.KINDS)}")
     trainer = train_or_load_autoencoder if what == "ae" else train_or_load_network
     return trainer(cfg, force=force, progress=progress, allow_training=allow_training, **kwargs)

@@ -21,7 +21,7 @@ from ..config import PRESET_NAMES, preset
 from ..evaluate import quick_evaluation
 from ..inference import Predictor
 from ..paths import ensure_dir, split_dir
-from . import MODELS, train_or_load
+from . import train_or_load
 from .network import distributed_context
 
 
@@ -42,7 +42,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
     """
     parser = argparse.ArgumentParser(prog=prog, description="Train and cache the models of a preset")
     parser.add_argument("--preset", default=None, choices=PRESET_NAMES, help="tiny, course or paper (default: CSNAP_FAST decides)")
-    parser.add_argument("--only", nargs="+", choices=MODELS, help="models to train (default: all)")
+    parser.add_argument("--only", nargs="+", choices=weights.KINDS, help="models to train (default: all)")
     parser.add_argument("--force", action="store_true", help="retrain even when cached weights exist")
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--epochs", type=positive_int, help="network epochs (default: the preset's)")
@@ -59,7 +59,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
         cfg = cfg.replace(net={"epochs": args.epochs})
     os.environ[weights.CHOICE_ENV] = "trained"  # this command trains your own weights; the shipped ones stay
     rank, world = distributed_context()
-    names = args.only or list(MODELS)
+    names = args.only or list(weights.KINDS)
     if "net" in names and "ae" not in names and weights.find(cfg, "ae") is None:
         names = ["ae", *names]  # the network learns the auto-encoder's codes
     for name in names:
