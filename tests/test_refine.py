@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from csnap_lib import geometry as G
 from csnap_lib import refine
@@ -567,3 +568,37 @@ def test_box_masks_are_those_of_the_whole_image():
         whole = (refine_depth._inside_box(cloud, R, t, centre, half) & (d.reshape(-1) > 0)).reshape(d.shape)
         assert np.array_equal(mask, whole)
     assert refine._box_masks(poses, d, K)[0].sum() > 100
+
+
+def test_limit_rotation_matches_the_rotation_vector_geodesic():
+    rng = np.random.default_rng(11)
+    cap = np.radians(2.0)
+    for _ in range(200):
+        R_ref = Rotation.random(random_state=rng).as_matrix()
+        axis = rng.normal(size=3)
+        w = axis / np.linalg.norm(axis) * rng.uniform(cap, np.pi - 1e-3)
+        R = Rotation.from_rotvec(w).as_matrix() @ R_ref
+        expected = Rotation.from_rotvec(w * cap / np.linalg.norm(w)).as_matrix() @ R_ref
+        assert np.allclose(refine_icp._limit_rotation(R, R_ref, cap), expected, atol=1e-9)
+
+
+def test_an_icp_run_resumed_is_the_longer_run():
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(4))
+    R0, t0 = perturb(R, t, np.random.default_rng(8), deg=1.5, cm=1.5)
+    whole = refine_icp._fit_pose(P, R0, t0, S, depth, K, iterations=10)
+    part = refine_icp._fit_pose(P, R0, t0, S, depth, K, iterations=3)
+    resumed = refine_icp._resume_fit(part, 7)
+    assert part.state.k == 3 and resumed.state.k == whole.state.k
+    assert np.array_equal(resumed.R, whole.R) and np.array_equal(resumed.t, whole.t)
+    assert not np.array_equal(part.R, whole.R)  # the three updates alone end elsewhere
+
+
+def test_screened_yaw_search_turns_round_as_the_full_one():
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(3))
+    R0 = R @ G.rot_y(np.pi)
+    full = refine.yaw_search(P, R0, t, S, depth, K, screen_iterations=None)
+    screened = refine.yaw_search(P, R0, t, S, depth, K)  # the default screens the candidates
+    assert screened.yaw_turn_deg == full.yaw_turn_deg
+    assert errors(screened.R, screened.t, R, t)[0] < 3.0

@@ -125,8 +125,13 @@ def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.nd
     turn = R @ R_ref.T
     if (np.trace(turn) - 1.0) / 2.0 > np.cos(max_angle) + 1e-9:  # cos of the turn's angle: clearly inside the cap
         return R
-    w = Rotation.from_matrix(turn).as_rotvec()  # axis-angle of the turn from R_ref to R
-    angle = float(np.linalg.norm(w))
+    angle = float(np.arccos(np.clip((np.trace(turn) - 1.0) / 2.0, -1.0, 1.0)))
+    if angle < 3.0:  # the log map in closed form, away from a half turn where it is ill-conditioned
+        w = angle / (2.0 * np.sin(angle)) * np.array([turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0],
+                                                       turn[1, 0] - turn[0, 1]])
+    else:
+        w = Rotation.from_matrix(turn).as_rotvec()  # axis-angle of the turn from R_ref to R
+        angle = float(np.linalg.norm(w))
     if angle <= max_angle:
         return R
     return _exp_so3(w * (max_angle / angle)) @ R_ref
@@ -277,7 +282,7 @@ def _icp_problem(model: _Model, d, K, Q, N, step, max_corr_dist: float, huber: f
     occl_tol = max(3.0 * max_corr_dist, 0.1 * s)  # an observed surface this much in front hides the point
     pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
     gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
-    stride = max(1, len(Q) // 800)  # the cost needs a fixed sample of the observed points, not all of them
+    stride = max(1, len(Q) // _COST_SAMPLE)  # the cost needs a fixed sample of the observed points, not all of them
     return _IcpProblem(model, d, K, Q, N, cKDTree(Q), Q[::stride], N[::stride], thickness, occl_tol, gate_floor,
                        max_corr_dist, huber)
 
@@ -318,6 +323,7 @@ def _stats(pb: _IcpProblem, Rm, tm):
     return int(len(i)), (float(np.sqrt(np.mean(r**2))) if r.size else float("nan"))
 
 
+_COST_SAMPLE = 800  # observed points the pose score uses (between this and twice this many)
 _MAX_ROT_STEP = np.radians(5.0)  # trust region of one update's rotation (rad)
 
 
@@ -344,14 +350,28 @@ def _gauss_newton_step(Xi, Qi, Ni, huber: float, gate: float):
     return step, c
 
 
-def _icp_iterations(pb: _IcpProblem, R0, t0, cost0: float, iterations: int, max_rotation_deg, history):
-    """The ICP loop from ``(R0, t0)`` (score ``cost0``): at most ``iterations`` updates, the gate shrinking
-    from ``max_corr_dist`` to ``gate_floor``, each rotation kept within ``max_rotation_deg`` of ``R0``.
-    Returns ``(best (cost, R, t), last R, last t, last cost, converged)``."""
-    best = (cost0, R0, t0)
-    Rk, tk, cost_k = R0.copy(), t0.copy(), cost0
-    converged = False
-    for k in range(int(iterations)):
+@dataclass(frozen=True, eq=False)
+class _IcpState:
+    """Where an ICP loop stands: ``k`` updates done, the last iterate ``(R, t)`` and its ``cost``, the best pose
+    seen ``best = (cost, R, t)`` and whether the updates became negligible."""
+
+    k: int
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,)
+    cost: float
+    best: tuple
+    converged: bool = False
+
+
+def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history) -> _IcpState:
+    """The ICP loop from ``st`` for at most ``iterations`` more updates: the gate shrinking from
+    ``max_corr_dist`` to ``gate_floor`` (by update number ``st.k`` onwards), each rotation kept within
+    ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`."""
+    best, Rk, tk, cost_k = st.best, st.R.copy(), st.t.copy(), st.cost
+    k, converged = st.k, st.converged
+    for _ in range(int(iterations)):
+        if converged:
+            break
         gate = max(pb.max_corr_dist * 0.75**k, pb.gate_floor)
         X, NX = _posed(pb, Rk, tk)
         if len(X) < 6:
@@ -366,20 +386,19 @@ def _icp_iterations(pb: _IcpProblem, R0, t0, cost0: float, iterations: int, max_
         if max_rotation_deg is not None:
             Rk = _limit_rotation(Rk, R0, np.radians(max_rotation_deg))
         cost_k = _cost(pb, Rk, tk)
+        k += 1
         if history is not None:
             history.append({"R": Rk.copy(), "t": tk.copy(), "cost": cost_k, "n_pairs": int(len(i)), "gate": gate})
         if cost_k < best[0]:
             best = (cost_k, Rk.copy(), tk.copy())
-        if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5:
-            converged = True
-            break
-    return best, Rk, tk, cost_k, converged
+        converged = bool(np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5)
+    return _IcpState(k, Rk, tk, cost_k, best, converged)
 
 
 @dataclass(frozen=True, eq=False)
 class _PoseFit:
     """One ICP run before its statistics (:func:`_refine_result` adds them): the problem (None: too few observed
-    points), the start and the returned pose."""
+    points), the start and the returned pose, and what :func:`_resume_fit` needs to run it further."""
 
     pb: _IcpProblem | None
     R0: np.ndarray  # (3, 3) start
@@ -388,6 +407,19 @@ class _PoseFit:
     t: np.ndarray  # (3,)
     converged: bool
     accepted: bool
+    cost0: float = float("nan")  # the start's score
+    state: _IcpState | None = None  # the loop's state (None: no problem)
+    max_rotation_deg: float | None = None
+
+
+def _chosen(pb: _IcpProblem | None, R0, t0, cost0: float, st: _IcpState, max_rotation_deg) -> _PoseFit:
+    """The :class:`_PoseFit` of a loop's state: the last iterate if it scores within 5 % of the best pose seen
+    (and below the start), else the best one; the start when nothing scored lower."""
+    cost, Rb, tb = st.best
+    if st.k and st.cost < cost0 and st.cost <= 1.05 * cost:
+        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
+        cost, Rb, tb = st.cost, st.R, st.t
+    return _PoseFit(pb, R0, t0, Rb, tb, st.converged, bool(cost < cost0), cost0, st, max_rotation_deg)
 
 
 def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
@@ -408,13 +440,17 @@ def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_mar
     cost0 = _cost(pb, R0, t0)
     if history is not None:
         history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
-    best, Rk, tk, cost_k, converged = _icp_iterations(pb, R0, t0, cost0, iterations, max_rotation_deg, history)
+    st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, cost0, (cost0, R0, t0)), iterations, max_rotation_deg, history)
+    return _chosen(pb, R0, t0, cost0, st, max_rotation_deg)
 
-    cost, Rb, tb = best
-    if iterations and cost_k < cost0 and cost_k <= 1.05 * cost:
-        # the last iterate is usually the most accurate; keep it unless an earlier one was clearly better
-        cost, Rb, tb = cost_k, Rk, tk
-    return _PoseFit(pb, R0, t0, Rb, tb, converged, bool(cost < cost0))
+
+def _resume_fit(fit: _PoseFit, iterations: int) -> _PoseFit:
+    """``fit`` run for at most ``iterations`` more updates, as if its run had been that much longer (the gate
+    goes on shrinking, the rotation cap stays about its start). A fit without a problem comes back as it is."""
+    if fit.pb is None or fit.state is None or int(iterations) <= 0:
+        return fit
+    st = _icp_iterations(fit.pb, fit.R0, fit.state, iterations, fit.max_rotation_deg, None)
+    return _chosen(fit.pb, fit.R0, fit.t0, fit.cost0, st, fit.max_rotation_deg)
 
 
 def _refine_result(fit: _PoseFit) -> RefineResult:

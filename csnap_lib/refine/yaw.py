@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import geometry
 from .depth import _check_depth_k, _observed_points
-from .icp import RefineResult, _fit_pose, _huber, _Model, _model, _pose_terms, _refine_result
+from .icp import RefineResult, _fit_pose, _huber, _Model, _model, _pose_terms, _refine_result, _resume_fit
 
 # the classes without a symmetry about the up axis: camera, laptop, mug
 YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
@@ -81,7 +81,7 @@ def _turn_score(each: np.ndarray, free: float, informative: np.ndarray) -> float
 
 def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 5,
                margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
-               **kwargs) -> RefineResult:
+               screen_iterations: int | None = 3, **kwargs) -> RefineResult:
     """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 10).
 
     ICP is local: it cannot turn round a camera, laptop or mug that the network placed facing the wrong way
@@ -91,7 +91,11 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     (:func:`_pose_terms` on a set of observed points that covers every turn, plus ``free_space_weight`` times
     the share of model points that float in front of the observed surface), refines the ``candidates``
     best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
-    one only when its score is below ``margin`` times the unturned one's. ``kwargs`` go to :func:`refine_pose`
+    one only when its score is below ``margin`` times the unturned one's. With ``screen_iterations`` each
+    candidate first gets that many ICP updates, and only the best-scoring one runs the rest of them (``None``:
+    every candidate runs them all). Why: the ranking after a few updates is the final one nearly always, and
+    the other candidates' updates cost most of the search's time (docs/experiments.md, "Screened yaw
+    candidates"). ``kwargs`` go to :func:`refine_pose`
     (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
     turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
     The ``margin`` below 1 keeps the true pose of a mug, whose turns explain a small image almost equally well,
@@ -127,8 +131,14 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
 
     order = np.argsort([_turn_score(e, f, informative) for e, f in zip(each, free, strict=True)], kind="stable")
     picks = [int(k) for k in order if k != 0][:int(candidates)]
-    fits = [_fit_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, model=model, **kwargs)
-            for k in picks]  # the turns' ICP, their statistics left for the chosen one
+    iterations = int(kwargs.pop("iterations", 10))
+    short = min(iterations, int(screen_iterations)) if screen_iterations is not None else iterations
+    fits = [_fit_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, model=model, iterations=short,
+                      **kwargs) for k in picks]  # the turns' ICP, their statistics left for the chosen one
+    if short < iterations and fits:  # the best screened turn alone runs the remaining updates
+        each, free = _turn_terms(scorer, [f.R for f in fits], [f.t for f in fits])
+        lead = int(np.argmin([_turn_score(e, f, informative) for e, f in zip(each, free, strict=True)]))
+        picks, fits = [picks[lead]], [_resume_fit(fits[lead], iterations - short)]
     each, free = _turn_terms(scorer, [base.R] + [f.R for f in fits], [base.t] + [f.t for f in fits])
     best_score = unturned = _turn_score(each[0], free[0], informative)
     best = None
