@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import dataset, geometry, inference, layout, paths, refine, train, weights
+from . import dataset, geometry, inference, layout, paths, quantize, refine, train, weights
 from .cli import output_file_problem, positive_int, run_cli
 from .config import preset
 from .facing import soft_labels
@@ -27,7 +27,7 @@ from .inference import Predictor
 from .losses import chamfer_distance
 from .models import centersnap
 from .models.autoencoder import PointCloudAE, build_autoencoder
-from .models.centersnap import autocast_dtype, build_model, default_device
+from .models.centersnap import build_model, default_device
 from .utils import atomic_write, cpu_info
 
 
@@ -79,13 +79,29 @@ def bench_render(n: int = 200, workers: int = 2) -> dict:
             ("render_instance_store_load_s" if store_existed else "render_instance_store_build_s"): round(store_s, 2)}
 
 
+def _inference_variants(model, cfg, device, auto: str) -> dict:
+    """``{precision: inference copy of model}`` for every path this machine runs (see :func:`bench_network`)."""
+    variants = {"fp32": centersnap.inference_model(model, device, bf16=False)}
+    if device.type == "cpu" and quantize.int8_available():  # calibrated on random images: speed, not accuracy
+        rng = np.random.default_rng(0)
+        h, w = cfg.image_size
+        fake = [{"rgb": rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                 "depth": rng.uniform(0.5, 1.5, (h, w)).astype(np.float32)} for _ in range(2)]
+        variants["int8"] = quantize.int8_model(model, cfg, scenes=fake, cache=False)
+    if auto == "bf16":
+        variants["bf16"] = centersnap.inference_model(model, device, bf16=True)
+    return variants
+
+
 def bench_network(repeat: int = 30) -> dict:
     """The CenterSnap forward pass (batch 1, eval) and the reconstruction of 6 objects from its maps.
 
     ``network_ms_WxH``: median forward time of the inference set-up that ``inference.predict`` uses
-    (``centersnap.inference_model``: BatchNorm folded, ``channels_last``, bf16 weights where the CPU has native
-    bf16, fp32 otherwise; CUDA when present); ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
-    fp32 weights) under bf16 autocast; ``..._min`` the fastest call (on
+    (``network_precision``, :func:`quantize.choose_precision`): BatchNorm folded, ``channels_last``, with bf16
+    weights where the CPU has native bf16, int8 (``quantize.int8_model``, calibrated on random images) on other
+    x86 CPUs, fp32 otherwise; CUDA when present. ``network_ms_WxH_fp32`` / ``_int8`` / ``_bf16`` the other
+    paths this machine runs, ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
+    fp32 weights) under autocast; ``..._min`` the fastest call (on
     a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``:
     ``inference.Predictor.decode`` (its defaults) on the maps of a 640x480 image with 6 objects: peak
     extraction, reading 6 vectors, the rotation read up first, the centre on the sub-cell peak's ray, the facing
@@ -95,16 +111,22 @@ def bench_network(repeat: int = 30) -> dict:
     """
     torch.manual_seed(0)
     device = centersnap.default_device()
-    model = centersnap.build_model(preset("course"), device).eval()
-    fast = centersnap.inference_model(model, device)
+    cfg = preset("course")
+    model = centersnap.build_model(cfg, device).eval()
+    auto = quantize.choose_precision("auto", device)
+    variants = _inference_variants(model, cfg, device, auto)
     figures = {"network_params": centersnap.count_parameters(model), "network_device": device.type,
+               "network_precision": auto,
                "network_autocast": str(centersnap.autocast_dtype(device)).replace("torch.", "")}
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     for w, h in ((320, 240), (640, 480)):
         cl = torch.channels_last  # as inference.Predictor.network_input prepares them
         rgb = torch.rand(1, 3, h, w, device=device).contiguous(memory_format=cl)
         depth = (0.5 + torch.rand(1, 1, h, w, device=device)).contiguous(memory_format=cl)
-        for name, m in ((f"network_ms_{w}x{h}", fast), (f"network_ms_{w}x{h}_unfolded", model)):
+        runs = [(f"network_ms_{w}x{h}", variants[auto], auto == "bf16")]
+        runs += [(f"network_ms_{w}x{h}_{p}", m, p == "bf16") for p, m in variants.items() if p != auto]
+        runs.append((f"network_ms_{w}x{h}_unfolded", model, True))
+        for name, m, autocast in runs:
             times = []
 
             def step(m=m, rgb=rgb, depth=depth, times=times):
@@ -112,7 +134,7 @@ def bench_network(repeat: int = 30) -> dict:
                 m(rgb, depth)
                 sync()
                 times.append(time.perf_counter() - t0)
-            with torch.no_grad(), centersnap.autocast_context(device):
+            with torch.no_grad(), centersnap.autocast_context(device, enabled=autocast):
                 figures[name] = round(1e3 * timeit(step, repeat=repeat, warmup=3), 2)
             figures[name + "_min"] = round(1e3 * min(times[3:]), 2)  # the undisturbed cost on a shared CPU
         figures[f"network_gflops_{w}x{h}"] = round(centersnap.count_flops(model, h, w) / 1e9, 2)
@@ -313,10 +335,9 @@ def main(argv=None, prog: str = "python -m csnap_lib.bench") -> dict:
     torch.set_num_threads(args.threads)
     cpu = cpu_info()
     device = default_device()
-    dtype = autocast_dtype(device)
     figures: dict = {"torch_threads": args.threads, "cpu_model": cpu["model"], "cpu_amx_bf16": cpu["amx_bf16"],
                      "cpu_avx512_bf16": cpu["avx512_bf16"], "cpu_cores": cpu["cores"], "device": device.type,
-                     "precision": "fp32" if dtype is None else str(dtype).replace("torch.", "")}
+                     "precision": quantize.choose_precision("auto", device)}
     print(f"CPU {cpu['model']} ({cpu['cores']} cores; AMX-BF16 {'yes' if cpu['amx_bf16'] else 'no'}, "
           f"AVX512-BF16 {'yes' if cpu['avx512_bf16'] else 'no'}), {args.threads} torch threads, "
           f"device {device.type}, precision {figures['precision']}", flush=True)

@@ -32,6 +32,7 @@ from .inference import Predictor
 from .losses import chamfer_distance
 from .models.autoencoder import reconstruct
 from .paths import REPO_ROOT, data_root, ensure_dir
+from .quantize import PRECISIONS
 from .targets import min_pixels_at
 from .utils import atomic_write
 from .viz.metrics_plots import plot_ap_curves
@@ -151,7 +152,7 @@ def default_out_dir(cfg: Config, split: str) -> Path:
 
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
                      max_scenes: int | None = None, predictor=None, fit_shapes: bool = True,
-                     refine_poses: bool = True) -> dict:
+                     refine_poses: bool = True, precision: str = "auto") -> dict:
     """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebooks 09, 10).
 
     Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``;
@@ -162,11 +163,13 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     ``reconstruction_refined`` measures like ``reconstruction`` the direct ones (``fitted``: how many of the
     matched objects' fits were accepted; ``timing["refine_ms_per_object"]`` includes the fit). It writes the AP curves
     (``ap_direct.png``, ``ap_refined.png``) and ``table.md`` (our rows next to the paper's CAMERA25 rows) into
-    ``out_dir`` (default :func:`default_out_dir`).
+    ``out_dir`` (default :func:`default_out_dir`). Without a ``predictor`` it loads the cached weights with the
+    network's ``precision`` (``quantize.choose_precision``); ``timing`` records the precision and ``total_s``.
     """
+    start = time.perf_counter()
     if predictor is None:
         _require_weights(cfg)
-        predictor = Predictor.from_cache(cfg)
+        predictor = Predictor.from_cache(cfg, precision=precision)
     files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
     decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
     run = _SplitRun()
@@ -184,7 +187,9 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     if refine_poses:
         out["reconstruction_refined"] = {**run.chamfers(run.canon_ref, run.cam_ref), "fitted": run.n_fitted}
     n = max(len(files), 1)
-    out["timing"] = {"scenes": len(files), "network_ms_mean": run.t_net / n, "reconstruction_ms_mean": run.t_rec / n,
+    out["timing"] = {"scenes": len(files), "precision": getattr(predictor, "precision", None),
+                     "total_s": time.perf_counter() - start,
+                     "network_ms_mean": run.t_net / n, "reconstruction_ms_mean": run.t_rec / n,
                      "detections": run.n_ref} | ({"refine_ms_per_object": run.t_ref / max(run.n_ref, 1)}
                                                   if refine_poses else {})
     out_dir = ensure_dir(Path(out_dir or default_out_dir(cfg, split)))
@@ -437,11 +442,11 @@ SECTIONS = ("autoencoder", "centersnap")
 network's figures (:func:`evaluate_network`, whose keys go to the top level of the JSON)."""
 
 
-def _run_section(name: str, cfg: Config, split: str, out_dir=None) -> dict:
+def _run_section(name: str, cfg: Config, split: str, out_dir=None, precision: str = "auto") -> dict:
     """One section's results as they go into the JSON file."""
     if name == "autoencoder":
         return {"autoencoder": evaluate_autoencoder(cfg, split)}
-    return evaluate_network(cfg, split, out_dir=out_dir)
+    return evaluate_network(cfg, split, out_dir=out_dir, precision=precision)
 
 
 def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
@@ -454,6 +459,9 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     parser.add_argument("--json", type=Path, help="JSON file to create or update with the results (after each section)")
     parser.add_argument("--out", type=Path,
                         help="folder for the figures and tables (default: <data root>/results/<preset>_<split>)")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS,
+                        help="the network's arithmetic: auto (bf16 with native bf16, else int8 on x86), fp32, bf16 "
+                             "or int8 (default auto; see csnap_lib.quantize)")
     args = parser.parse_args(argv)
     if args.json is not None and _json_problem(args.json):
         parser.error(f"argument --json: {_json_problem(args.json)}")
@@ -464,7 +472,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     _require_weights(cfg, ("ae",) if names == ["autoencoder"] else weights.KINDS)
     results = {}
     for name in names:
-        part = json_safe(_run_section(name, cfg, args.split, args.out))
+        part = json_safe(_run_section(name, cfg, args.split, args.out, args.precision))
         results.update(part)
         print(json.dumps(part, indent=2), flush=True)
         if args.json:

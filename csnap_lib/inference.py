@@ -37,6 +37,7 @@ from .config import preset
 from .facing import FACING_MODES, angles_from_logits, turn_rotations
 from .layout import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 from .models.centersnap import autocast_context, default_device, inference_model
+from .quantize import choose_precision, int8_model
 
 TRANSLATION_MODES = ("peak", "regressed")
 ROTATION_MODES = ("up_first", "svd")
@@ -436,7 +437,7 @@ class Predictor:
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
                  translation: str = "peak", facing: str = "combined", facing_min_confidence: float = 0.5,
-                 rotation: str = "up_first", unit_diagonal: bool = True):
+                 rotation: str = "up_first", unit_diagonal: bool = True, precision: str = "auto"):
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
         if facing not in FACING_MODES:
@@ -450,7 +451,11 @@ class Predictor:
         self.unit_diagonal = bool(unit_diagonal)
 
         self.device = torch.device(device) if device is not None else default_device()
-        self.model = inference_model(model, self.device)  # a folded (bf16 where native) copy
+        self.precision = choose_precision(precision, self.device)  # fp32, bf16 or int8 (quantize module)
+        if self.precision == "int8":
+            self.model = int8_model(model, cfg)
+        else:  # a folded copy, bf16 weights on a CPU with native bf16
+            self.model = inference_model(model, self.device, bf16=self.precision == "bf16")
         self.autoencoder = autoencoder.to(self.device).eval()
         self.cfg = cfg
         self.threshold = cfg.net.peak_threshold if threshold is None else float(threshold)
@@ -485,7 +490,7 @@ class Predictor:
     def maps(self, rgb: np.ndarray, depth: np.ndarray) -> dict:
         """The network's output maps for one validated image at the training resolution."""
         x, d = self.network_input(rgb, depth)
-        with autocast_context(self.device):
+        with autocast_context(self.device, enabled=self.precision == "bf16"):
             return self.model(x, d)
 
     @torch.no_grad()

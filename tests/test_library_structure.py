@@ -21,6 +21,7 @@ CHAIN = [  # docs/library.md, top to bottom: a module imports only modules of ea
     {"losses"},
     {"models"},
     {"weights"},
+    {"quantize"},
     {"train"},
     {"inference"},
     {"refine"},

@@ -136,19 +136,23 @@ class CenterSnap(nn.Module):
         """All output maps, float32, cropped to ``(H/8, W/8)`` (see the module docstring)."""
         feats = self.features(rgb, depth)
         pyramid = [feats["P3"], feats["P4"], feats["P5"]]
-        ho, wo = rgb.shape[-2] // self.stride, rgb.shape[-1] // self.stride
         if self.fused_heads is not None:
-            out = dict(zip(OUTPUT_KEYS, self.fused_heads(pyramid)))
+            maps = self.fused_heads(pyramid)
         else:
-            out = {
-                "heatmap": self.heatmap_head(pyramid),  # (B, 1, H/8, W/8)
-                "params": self.params_head(pyramid),  # (B, 141, H/8, W/8)
-                "depth": self.depth_head(pyramid),  # (B, 1, H/8, W/8)
-                "semantic": self.semantic_head(pyramid),  # (B, 7, H/8, W/8)
-            }
+            maps = [self.heatmap_head(pyramid),  # (B, 1, H/8, W/8)
+                    self.params_head(pyramid),  # (B, 141, H/8, W/8)
+                    self.depth_head(pyramid),  # (B, 1, H/8, W/8)
+                    self.semantic_head(pyramid)]  # (B, 7, H/8, W/8)
+        return self.output_dict(maps, rgb.shape[-2], rgb.shape[-1])
+
+    def output_dict(self, maps: list, h: int, w: int) -> dict:
+        """The heads' ``maps`` (in ``OUTPUT_KEYS`` order, padded) as the output dict of an ``h x w`` input:
+        the facing logits split off the parameter map, every map cropped to ``(h/8, w/8)`` and float32."""
+        out = dict(zip(OUTPUT_KEYS, maps, strict=True))
         if self.facing_bins:  # the parameter head's last channels are the facing-angle logits
             p = out["params"]
             out["params"], out["facing"] = p[:, :PARAM_DIM], p[:, PARAM_DIM:]
+        ho, wo = h // self.stride, w // self.stride
         return {k: v[..., :ho, :wo].float() for k, v in out.items()}
 
 
@@ -195,7 +199,7 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     return folded
 
 
-def inference_model(model: nn.Module, device=None) -> nn.Module:
+def inference_model(model: nn.Module, device=None, bf16: bool | None = None) -> nn.Module:
     """The fastest inference copy of ``model``: BatchNorm folded (:func:`fold_batchnorm`), ``channels_last``,
     and on CPUs with native bf16 the weights stored in bf16, and the four heads run as one
     :class:`~csnap_lib.models.heads.FusedMergeHeads` (``inference.Predictor`` runs it; notebook 08).
@@ -204,10 +208,14 @@ def inference_model(model: nn.Module, device=None) -> nn.Module:
     forward pass for 11.9 M parameters); storing them in bf16 once does the same arithmetic without the
     casts. The input normalisation stays in fp32 and every output comes back as fp32. Elsewhere (fp32 CPUs,
     CUDA) the copy keeps fp32 weights and is meant to run under :func:`autocast_context` as before.
+    ``bf16`` (default: where native) chooses the bf16 weights on the CPU; ``bf16=False`` keeps fp32 (the int8
+    path of ``csnap_lib.quantize`` starts from it).
     """
     device = default_device() if device is None else torch.device(device)
     fast = prepare_model(fold_batchnorm(model), device)
-    if device.type == "cpu" and autocast_dtype(device) == torch.bfloat16:
+    if bf16 is None:
+        bf16 = autocast_dtype(device) == torch.bfloat16
+    if device.type == "cpu" and bf16:
         fast = fast.to(torch.bfloat16)
         for name, buf in list(fast.named_buffers(recurse=False)):
             setattr(fast, name, buf.float())  # the ImageNet mean / std stay fp32

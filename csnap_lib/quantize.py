@@ -1,0 +1,228 @@
+"""The network in int8 for CPUs without native bf16 (notebook ``08``).
+
+On a CPU with AMX-BF16 or AVX512-BF16 the inference model runs in bf16 (``centersnap.inference_model``). Most
+student laptops have AVX2 only: there bf16 is emulated and slow, and fp32 is the float path. Their integer
+units still multiply 8-bit numbers fast, so this module offers a third path:
+
+1. **Prepare.** The BatchNorm-folded network (backbone and fused heads) is traced with PyTorch's FX graph mode
+   quantization for x86 (``torch.ao.quantization``, the ``fbgemm`` kernels). The convolutions of the ResNet
+   layers, the FPN and the heads get int8 weights (one scale per output channel) and int8 activations (one
+   scale per tensor). Three parts stay in fp32 (:data:`FLOAT_MODULES`). The depth stem reads metres, and one
+   8-bit step of the normalised depth would be about 1.5 cm. The RGB stem has 3 input channels, too few for
+   the int8 kernels to gain. The 1x1 predictors write metres and shape codes side by side.
+2. **Calibrate.** Observers record the range of every activation on a few training scenes (``calibration``),
+   the same preprocessing the predictor uses.
+3. **Convert.** The observed ranges become the int8 scales. The result is cached under
+   ``<data root>/cache/int8``, keyed by the weights, so the next predictor loads it in a second or two.
+
+:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it, int8 on other x86 CPUs, fp32
+elsewhere; the ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
+``inference.Predictor(precision=...)`` and ``python -m csnap_lib.evaluate --precision`` take the same names.
+How int8 compares with fp32 in speed and accuracy: docs/experiments.md, "int8 inference".
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import dataset
+from .config import Config
+from .models.centersnap import CenterSnap, inference_model
+from .paths import cache_dir, ensure_dir, split_dir
+from .utils import atomic_write, cpu_has_bf16
+
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
+PRECISION_ENV = "CSNAP_PRECISION"
+ENGINE = "fbgemm"  # PyTorch's x86 int8 kernels; the fastest of fbgemm, onednn and x86 on the AVX2 CPU measured
+FLOAT_MODULES = ("backbone.depth_stem", "backbone.rgb_stem", "heads.predictors")  # kept fp32 (see above)
+CALIBRATION_SCENES = 16  # training scenes whose activations set the int8 scales
+CACHE_VERSION = 2  # bump when the quantization recipe changes: old cache files are then ignored
+
+
+def int8_available() -> bool:
+    """True when this PyTorch build has the x86 int8 kernels (``fbgemm``)."""
+    return ENGINE in torch.backends.quantized.supported_engines
+
+
+def choose_precision(precision: str = "auto", device=None) -> str:
+    """The inference path for ``precision`` on ``device``: ``"fp32"``, ``"bf16"`` or ``"int8"`` (notebook 08).
+
+    ``"auto"`` reads ``CSNAP_PRECISION`` first; unset, it is ``"bf16"`` on CUDA (autocast) and on CPUs with
+    native bf16, ``"int8"`` on other CPUs with the int8 kernels, ``"fp32"`` otherwise. A ``ValueError`` names
+    the problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and
+    int8 runs on the CPU only.
+    """
+    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    source = "precision"
+    if precision == "auto" and os.environ.get(PRECISION_ENV):
+        precision, source = os.environ[PRECISION_ENV].strip().lower(), PRECISION_ENV
+        if precision not in PRECISIONS:
+            raise ValueError(f"{PRECISION_ENV} must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        if device.type == "cuda" or cpu_has_bf16():
+            return "bf16"
+        return "int8" if int8_available() else "fp32"
+    if precision == "bf16" and device.type == "cpu" and not cpu_has_bf16():
+        raise ValueError(f"{source}={precision!r}: this CPU has no native bf16 (AMX-BF16 or AVX512-BF16); "
+                         "use fp32 or int8")
+    if precision == "int8" and (device.type != "cpu" or not int8_available()):
+        raise ValueError(f"{source}={precision!r}: int8 needs the CPU and PyTorch's x86 int8 kernels "
+                         f"({ENGINE}); use fp32" + (" or bf16" if device.type == "cuda" else ""))
+    return precision
+
+
+class _Core(nn.Module):
+    """The part of a folded :class:`CenterSnap` that int8 runs: normalised, padded ``rgb`` and ``depth`` ->
+    the fused heads' four maps ``(heatmap, params, depth, semantic)`` at stride 8, uncropped."""
+
+    def __init__(self, fast: CenterSnap):
+        super().__init__()
+        self.backbone, self.heads = fast.backbone, fast.fused_heads
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple:
+        f = self.backbone(x, d)
+        return tuple(self.heads([f["P3"], f["P4"], f["P5"]]))
+
+
+def _without_identities(module: nn.Module) -> nn.Module:
+    """``module`` with the ``nn.Identity`` that BatchNorm folding leaves in each ``nn.Sequential`` removed, so
+    that the quantizer sees ``conv -> relu`` and fuses the pair into one int8 kernel."""
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Sequential) and any(isinstance(m, nn.Identity) for m in child):
+            kept = [m for m in child if not isinstance(m, nn.Identity)]
+            setattr(module, name, nn.Sequential(*kept) if kept else nn.Identity())
+        _without_identities(getattr(module, name))
+    return module
+
+
+class Int8CenterSnap(nn.Module):
+    """A :class:`CenterSnap` whose backbone and heads run in int8: the same ``forward(rgb, depth)`` contract
+    and the same float32 output dict (``models.centersnap``), from :func:`int8_model` (notebook 08)."""
+
+    def __init__(self, fast: CenterSnap, core: nn.Module):
+        super().__init__()
+        self.float_model = fast  # its input checks, normalisation, padding and output layout
+        self.core = core
+        self.stride = fast.stride
+
+    def inputs(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The checked, normalised, padded fp32 inputs of the int8 core (what calibration feeds it too)."""
+        m = self.float_model
+        m.check_inputs(rgb, depth)
+        x, d = m.normalise(rgb.float(), depth.float())
+        cl = torch.channels_last
+        return m.pad(x).contiguous(memory_format=cl), m.pad(d).contiguous(memory_format=cl)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
+        maps = self.core(*self.inputs(rgb, depth))
+        return self.float_model.output_dict(list(maps), rgb.shape[-2], rgb.shape[-1])
+
+
+def _qconfig_mapping():
+    """The x86 default (per-channel int8 weights, histogram-calibrated activations), without :data:`FLOAT_MODULES`."""
+    from torch.ao.quantization import get_default_qconfig_mapping  # only where int8 is asked for
+    mapping = get_default_qconfig_mapping(ENGINE)
+    for name in FLOAT_MODULES:
+        mapping = mapping.set_module_name(name, None)
+    return mapping
+
+
+def _prepared(fast: CenterSnap, example: tuple):
+    """The FX-prepared core (observers inserted) of the folded model ``fast``."""
+    # only where int8 is asked for: importing it warns that FX quantization moves to torchao (not installable
+    # beside this torch build), and PyTorch's own FX quantization still works
+    from torch.ao.quantization.quantize_fx import prepare_fx
+    core = _without_identities(_Core(copy.deepcopy(fast)).eval())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return prepare_fx(core, _qconfig_mapping(), example)
+
+
+def _converted(prepared) -> nn.Module:
+    from torch.ao.quantization.quantize_fx import convert_fx  # see _prepared
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return convert_fx(prepared)
+
+
+def weights_key(model: nn.Module) -> str:
+    """A short hex digest of ``model``'s parameters and buffers (names, shapes, values): the cache key."""
+    h = hashlib.blake2b(digest_size=8)
+    for name, t in model.state_dict().items():
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().float().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def calibration_scenes(cfg: Config, n: int = CALIBRATION_SCENES, progress: bool = False) -> list[dict]:
+    """The first ``n`` training scenes of ``cfg``: from its train split when generated, else rendered into
+    ``<data root>/cache/calibration/<preset>`` (the same scenes: scene ``i`` depends on the seed and ``i``)."""
+    train = split_dir(cfg.name, "train")
+    files = sorted(train.glob("scene_*.npz"))[:n] if train.is_dir() else []
+    if len(files) < n:
+        out = cache_dir() / "calibration" / cfg.name
+        dataset.generate(cfg, "train", n, cfg.scene_seed("train"), out, progress=progress)
+        files = sorted(out.glob("scene_*.npz"))[:n]
+    return [dataset.load_scene(f) for f in files]
+
+
+def _cache_path(cfg: Config, key: str) -> Path:
+    tag = f"{cfg.name}_{key}_{ENGINE}_torch{torch.__version__.split('+')[0]}_v{CACHE_VERSION}"
+    return cache_dir() / "int8" / f"{tag}.pt"
+
+
+def int8_model(model: CenterSnap, cfg: Config, scenes=None, cache: bool = True,
+               progress: bool = False) -> Int8CenterSnap:
+    """``model`` (a trained :class:`CenterSnap`) as an :class:`Int8CenterSnap` on the CPU (notebook 08).
+
+    Calibrated on ``scenes`` (dicts with ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) metres; default
+    :func:`calibration_scenes`) at ``cfg.image_size``. With ``cache`` the int8 scales and weights are read from,
+    or written to, ``<data root>/cache/int8`` (keyed by :func:`weights_key`), so calibration runs once per
+    set of weights. Needs :func:`int8_available`.
+    """
+    if not int8_available():
+        raise ValueError(f"int8 needs PyTorch's x86 int8 kernels ({ENGINE}), which this build lacks; use fp32")
+    torch.backends.quantized.engine = ENGINE
+    fast = inference_model(model, "cpu", bf16=False)
+    h, w = cfg.image_size
+    example = Int8CenterSnap(fast, nn.Identity()).inputs(torch.zeros(1, 3, h, w), torch.ones(1, 1, h, w))
+    path = _cache_path(cfg, weights_key(model)) if cache else None
+    prepared = _prepared(fast, example)
+    if path is not None and path.is_file():
+        with torch.no_grad():
+            prepared(*example)  # any range: the scales come from the file
+        core = _converted(prepared)
+        try:
+            with warnings.catch_warnings():  # the packed int8 weights are stored through the old TypedStorage
+                warnings.simplefilter("ignore", UserWarning)
+                core.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+            return Int8CenterSnap(fast, core.eval())
+        except (RuntimeError, EOFError, OSError, ValueError) as exc:
+            warnings.warn(f"int8 cache {path.name} unreadable ({type(exc).__name__}); calibrating again", stacklevel=2)
+            prepared = _prepared(fast, example)
+    wrapper = Int8CenterSnap(fast, prepared)
+    for scene in (calibration_scenes(cfg, progress=progress) if scenes is None else scenes):
+        rgb = torch.from_numpy(np.ascontiguousarray(scene["rgb"])).permute(2, 0, 1)[None].float() / 255.0
+        depth = torch.from_numpy(np.ascontiguousarray(scene["depth"], dtype=np.float32))[None, None]
+        if tuple(rgb.shape[-2:]) != (h, w):
+            raise ValueError(f"calibration scene of {tuple(rgb.shape[-2:])} pixels, expected {(h, w)} (cfg.image_size)")
+        with torch.no_grad():
+            prepared(*wrapper.inputs(rgb, depth))
+    core = _converted(prepared).eval()
+    if path is not None:
+        ensure_dir(path.parent)
+        with atomic_write(path, "wb") as f, warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # as on loading
+            torch.save(core.state_dict(), f)
+    return Int8CenterSnap(fast, core)
