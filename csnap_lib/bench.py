@@ -98,9 +98,10 @@ def bench_network(repeat: int = 30) -> dict:
 
     ``network_ms_WxH``: median forward time of the inference set-up that ``inference.predict`` uses
     (``network_precision``, :func:`quantize.choose_precision`): BatchNorm folded, ``channels_last``, with bf16
-    weights where the CPU has native bf16, int8 (``quantize.int8_model``, calibrated on random images) on other
-    x86 CPUs, fp32 otherwise; CUDA when present. ``network_ms_WxH_fp32`` / ``_int8`` / ``_bf16`` the other
-    paths this machine runs, ``network_ms_WxH_unfolded`` the training model (BatchNorm kept,
+    weights where the CPU has native bf16, fp32 otherwise; CUDA when present. ``network_ms_WxH_int8`` the int8
+    path (``quantize.int8_model``, calibrated on random images: its speed, not its accuracy) and
+    ``network_ms_WxH_fp32`` the fp32 one where it is not the default; ``network_ms_WxH_unfolded`` the training
+    model (BatchNorm kept,
     fp32 weights) under autocast; ``..._min`` the fastest call (on
     a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``:
     ``inference.Predictor.decode`` (its defaults) on the maps of a 640x480 image with 6 objects: peak

@@ -460,8 +460,8 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     parser.add_argument("--out", type=Path,
                         help="folder for the figures and tables (default: <data root>/results/<preset>_<split>)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
-                        help="the network's arithmetic: auto (bf16 with native bf16, else int8 on x86), fp32, bf16 "
-                             "or int8 (default auto; see csnap_lib.quantize)")
+                        help="the network's arithmetic: auto (bf16 with native bf16, else fp32), fp32, bf16 or int8 "
+                             "(default auto; see csnap_lib.quantize)")
     args = parser.parse_args(argv)
     if args.json is not None and _json_problem(args.json):
         parser.error(f"argument --json: {_json_problem(args.json)}")

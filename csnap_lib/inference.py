@@ -433,6 +433,11 @@ class Predictor:
     (the metric diagonal, metres). Why: the decoder's clouds come out a little small (notebook 08; see
     docs/experiments.md, "Decoded clouds scaled to unit diagonal"). Each detection's
     ``extras["decoded_diagonal"]`` keeps the decoded cloud's diagonal, which the refinement's ICP uses.
+
+    ``precision``: the network's arithmetic (``quantize.choose_precision``). ``"auto"`` (default) is bf16 on a
+    CPU with native bf16 and fp32 elsewhere; ``"int8"`` runs ``quantize.int8_model``, about twice as fast on an
+    AVX2 CPU, with the refined figures a few points lower (notebook 08; docs/experiments.md, "int8 inference").
+    ``self.precision`` holds the path chosen.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,

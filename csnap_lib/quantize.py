@@ -2,7 +2,8 @@
 
 On a CPU with AMX-BF16 or AVX512-BF16 the inference model runs in bf16 (``centersnap.inference_model``). Most
 student laptops have AVX2 only: there bf16 is emulated and slow, and fp32 is the float path. Their integer
-units still multiply 8-bit numbers fast, so this module offers a third path:
+units still multiply 8-bit numbers fast, so this module offers a third path, for when speed matters more
+than the last points of accuracy (a live widget, a quick look):
 
 1. **Prepare.** The BatchNorm-folded network (backbone and fused heads) is traced with PyTorch's FX graph mode
    quantization for x86 (``torch.ao.quantization``, the ``fbgemm`` kernels). The convolutions of the ResNet
@@ -15,10 +16,10 @@ units still multiply 8-bit numbers fast, so this module offers a third path:
 3. **Convert.** The observed ranges become the int8 scales. The result is cached under
    ``<data root>/cache/int8``, keyed by the weights, so the next predictor loads it in a second or two.
 
-:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it, int8 on other x86 CPUs, fp32
-elsewhere; the ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
+:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere; int8 runs
+only when asked for, because it costs the refinement accuracy on cameras (docs/experiments.md, "int8
+inference"). The ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
 ``inference.Predictor(precision=...)`` and ``python -m csnap_lib.evaluate --precision`` take the same names.
-How int8 compares with fp32 in speed and accuracy: docs/experiments.md, "int8 inference".
 """
 
 from __future__ import annotations
@@ -56,9 +57,10 @@ def choose_precision(precision: str = "auto", device=None) -> str:
     """The inference path for ``precision`` on ``device``: ``"fp32"``, ``"bf16"`` or ``"int8"`` (notebook 08).
 
     ``"auto"`` reads ``CSNAP_PRECISION`` first; unset, it is ``"bf16"`` on CUDA (autocast) and on CPUs with
-    native bf16, ``"int8"`` on other CPUs with the int8 kernels, ``"fp32"`` otherwise. A ``ValueError`` names
-    the problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and
-    int8 runs on the CPU only.
+    native bf16, ``"fp32"`` otherwise. int8 is never automatic: it halves the network's time on an AVX2 CPU
+    but loses points after the refinement (docs/experiments.md, "int8 inference"). A ``ValueError`` names the
+    problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and int8
+    runs on the CPU only.
     """
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     if precision not in PRECISIONS:
@@ -69,9 +71,7 @@ def choose_precision(precision: str = "auto", device=None) -> str:
         if precision not in PRECISIONS:
             raise ValueError(f"{PRECISION_ENV} must be one of {PRECISIONS}, got {precision!r}")
     if precision == "auto":
-        if device.type == "cuda" or cpu_has_bf16():
-            return "bf16"
-        return "int8" if int8_available() else "fp32"
+        return "bf16" if device.type == "cuda" or cpu_has_bf16() else "fp32"
     if precision == "bf16" and device.type == "cpu" and not cpu_has_bf16():
         raise ValueError(f"{source}={precision!r}: this CPU has no native bf16 (AMX-BF16 or AVX512-BF16); "
                          "use fp32 or int8")

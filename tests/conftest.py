@@ -7,7 +7,7 @@ import pytest
 
 os.environ.setdefault("CSNAP_FAST", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
-# the same arithmetic on every CPU (auto would be int8 on AVX2, bf16 with AMX); test_quantize tests the others
+# the same arithmetic on every CPU (auto would be bf16 with AMX); test_quantize tests the other paths
 os.environ.setdefault("CSNAP_PRECISION", "fp32")
 
 

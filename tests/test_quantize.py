@@ -42,9 +42,9 @@ def test_choose_precision_rules(monkeypatch):
     assert quantize.choose_precision("auto", "cpu") == "bf16"
     monkeypatch.setattr(quantize, "cpu_has_bf16", lambda: False)
     monkeypatch.setattr(quantize, "int8_available", lambda: True)
-    assert quantize.choose_precision("auto", "cpu") == "int8"
+    assert quantize.choose_precision("auto", "cpu") == "fp32"  # int8 only when asked for
+    assert quantize.choose_precision("int8", "cpu") == "int8"
     monkeypatch.setattr(quantize, "int8_available", lambda: False)
-    assert quantize.choose_precision("auto", "cpu") == "fp32"
     assert quantize.choose_precision("fp32", "cpu") == "fp32"
     with pytest.raises(ValueError, match="no native bf16"):
         quantize.choose_precision("bf16", "cpu")
