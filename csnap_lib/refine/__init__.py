@@ -23,7 +23,8 @@ code does not contain it, so this package is the course's own version, kept shor
    refines a pose, it cannot turn round one that faces the wrong way, and without the cap it would try.
 7. **Turn round, then refine** (:func:`yaw_search`, the course's addition, for the classes without a symmetry
    about the up axis: camera, laptop, mug). The model turned about its up axis in 15-degree steps is scored
-   against the depth; the best turns are refined like the prediction, and the best-explaining result is kept.
+   against the depth; the best turns get a few ICP updates each, the best of them the rest, and the
+   best-explaining result is kept.
 
 Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
 from a local plane fit of the canonical cloud.
