@@ -268,9 +268,9 @@ def _worker_make(index: int) -> int:
     return index
 
 
-def _pool_context():
-    """Worker processes without an inherited OpenGL context: forked from a clean server process that has
-    imported the generator once (so each later pool starts in a fraction of a second: about 0.5 s instead of
+def pool_context():
+    """Worker processes without an inherited OpenGL context or torch thread pool: forked from a clean server
+    process that has imported the generator once (so each later pool starts in a fraction of a second: about 0.5 s instead of
     2 s for two workers), or spawned where there is no fork server."""
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
@@ -349,7 +349,7 @@ def generate(cfg: Config, split: str, n: int, seed: int, out, workers: int = 1,
                 _worker_make(i)
                 bar.update()
         else:
-            ctx = _pool_context()
+            ctx = pool_context()
             with ctx.Pool(workers, initializer=_worker_init,
                           initargs=(cfg, split, seed, str(out), store, True)) as pool:
                 for _ in pool.imap_unordered(_worker_make, todo, chunksize=4):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import dataset, geometry, metrics, refine, shapes, weights
-from .cli import output_dir_problem, output_file_problem, run_cli
+from .cli import output_dir_problem, output_file_problem, positive_int, run_cli
 from .config import PRESET_NAMES, SPLITS, Config, preset
 from .geometry import CLASS_NAMES, canonical_to_camera
 from .inference import Predictor
@@ -152,7 +153,7 @@ def default_out_dir(cfg: Config, split: str) -> Path:
 
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
                      max_scenes: int | None = None, predictor=None, fit_shapes: bool = True,
-                     refine_poses: bool = True, precision: str = "auto") -> dict:
+                     refine_poses: bool = True, precision: str = "auto", workers: int | None = None) -> dict:
     """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebooks 09, 10).
 
     Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``;
@@ -165,16 +166,26 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     (``ap_direct.png``, ``ap_refined.png``) and ``table.md`` (our rows next to the paper's CAMERA25 rows) into
     ``out_dir`` (default :func:`default_out_dir`). Without a ``predictor`` it loads the cached weights with the
     network's ``precision`` (``quantize.choose_precision``); ``timing`` records the precision and ``total_s``.
+    Without a ``predictor`` the scenes are shared among ``workers`` processes (default: up to 2, the CPU's
+    cores), one torch thread each: the refinement runs on one core, so two processes take about half the
+    time. The results are merged in scene order; ``timing``'s per-image times are then those of a worker.
     """
     start = time.perf_counter()
+    files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
+    workers = _worker_count(workers, predictor, len(files))
     if predictor is None:
         _require_weights(cfg)
-        predictor = Predictor.from_cache(cfg, precision=precision)
-    files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
-    decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
-    run = _SplitRun()
-    for f in tqdm(files, desc=f"evaluating {cfg.name}/{split}", disable=not progress):
-        run.add_scene(dataset.load_scene(f), predictor, cfg, refine_poses, decoder)
+    if workers > 1:
+        run, used = _parallel_run(files, cfg, precision, refine_poses, fit_shapes, workers, progress,
+                                  f"evaluating {cfg.name}/{split}")
+    else:
+        predictor = Predictor.from_cache(cfg, precision=precision) if predictor is None else predictor
+        used = getattr(predictor, "precision", None)
+        decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
+        run = _SplitRun()
+        for f in tqdm(files, desc=f"evaluating {cfg.name}/{split}", disable=not progress):
+            run.add_scene(dataset.load_scene(f), predictor, cfg, refine_poses, decoder)
+    fitted = fit_shapes and refine_poses
     variants = [("direct", run.direct, "nocs"), ("direct_exact_iou", run.direct, "exact")]
     if refine_poses:
         variants.insert(1, ("refined", run.refined, "nocs"))
@@ -187,14 +198,56 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     if refine_poses:
         out["reconstruction_refined"] = {**run.chamfers(run.canon_ref, run.cam_ref), "fitted": run.n_fitted}
     n = max(len(files), 1)
-    out["timing"] = {"scenes": len(files), "precision": getattr(predictor, "precision", None),
+    out["timing"] = {"scenes": len(files), "precision": used, "workers": workers,
                      "total_s": time.perf_counter() - start,
                      "network_ms_mean": run.t_net / n, "reconstruction_ms_mean": run.t_rec / n,
                      "detections": run.n_ref} | ({"refine_ms_per_object": run.t_ref / max(run.n_ref, 1)}
                                                   if refine_poses else {})
     out_dir = ensure_dir(Path(out_dir or default_out_dir(cfg, split)))
-    out["outputs"] = _write_outputs(out, curves, out_dir, f"{cfg.name}/{split}", len(files), decoder is not None)
+    out["outputs"] = _write_outputs(out, curves, out_dir, f"{cfg.name}/{split}", len(files), fitted)
     return out
+
+
+def _worker_count(workers, predictor, n_files: int) -> int:
+    """How many processes evaluate: 1 with a given ``predictor`` or few scenes, else ``workers`` (default: the
+    CPU's cores, at most 2)."""
+    if workers is not None and int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if predictor is not None or n_files < 8:
+        return 1
+    return int(workers) if workers is not None else max(1, min(2, os.cpu_count() or 1))
+
+
+_EVAL_WORKER: dict = {}  # one evaluation worker process's predictor and settings
+
+
+def _eval_worker_init(cfg: Config, precision: str, refine_poses: bool, fit_shapes: bool) -> None:
+    """Set up an evaluation process: one torch thread (the other worker has the other core), the predictor."""
+    torch.set_num_threads(1)
+    predictor = Predictor.from_cache(cfg, precision=precision)
+    decoder = predictor.autoencoder if fit_shapes and refine_poses else None
+    _EVAL_WORKER.update(cfg=cfg, predictor=predictor, refine_poses=refine_poses, decoder=decoder)
+
+
+def _eval_worker_scene(path: str) -> "_SplitRun":
+    """One scene evaluated in a worker: its own :class:`_SplitRun`."""
+    w, run = _EVAL_WORKER, _SplitRun()
+    run.add_scene(dataset.load_scene(path), w["predictor"], w["cfg"], w["refine_poses"], w["decoder"])
+    run.precision = w["predictor"].precision
+    return run
+
+
+def _parallel_run(files, cfg: Config, precision: str, refine_poses: bool, fit_shapes: bool, workers: int,
+                  progress: bool, desc: str) -> tuple["_SplitRun", str | None]:
+    """The scenes ``files`` evaluated by ``workers`` processes, merged in order; and the precision they ran."""
+    run, used = _SplitRun(), None
+    ctx = dataset.pool_context()
+    with ctx.Pool(workers, initializer=_eval_worker_init, initargs=(cfg, precision, refine_poses, fit_shapes)) as pool:
+        for part in tqdm(pool.imap(_eval_worker_scene, [str(f) for f in files], chunksize=2), total=len(files),
+                         desc=desc, disable=not progress):
+            run.merge(part)
+            used = part.precision
+    return run, used
 
 
 class _SplitRun:
@@ -206,6 +259,7 @@ class _SplitRun:
         self.canon_ref, self.cam_ref, self.n_fitted = [], [], 0
         self.t_net = self.t_rec = self.t_ref = 0.0
         self.n_ref = 0
+        self.precision = None  # the network's precision, set by a worker process
 
     def add_scene(self, scene: dict, predictor, cfg: Config, refine_poses: bool, decoder) -> None:
         """Predict one scene, refine (when asked) and keep its results and its matched objects' clouds."""
@@ -235,6 +289,14 @@ class _SplitRun:
             self.n_fitted += int(fit is not None and fit.accepted)
             self.cam_gt.append(canonical_to_camera(true, T[:3, :3], T[:3, 3], scene["scales"][i]))
             self.classes.append(cid)
+
+    def merge(self, other: "_SplitRun") -> None:
+        """Append ``other``'s scenes (evaluated after this run's) to this run."""
+        for name in ("direct", "refined", "canon_pred", "canon_gt", "cam_pred", "cam_gt", "classes", "canon_ref",
+                     "cam_ref"):
+            getattr(self, name).extend(getattr(other, name))
+        for name in ("n_fitted", "t_net", "t_rec", "t_ref", "n_ref"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
 
     def chamfers(self, canon: list, cam: list) -> dict:
         """Chamfer distances of the matched objects' clouds ``canon`` / ``cam`` to the truth, per category."""
@@ -442,11 +504,12 @@ SECTIONS = ("autoencoder", "centersnap")
 network's figures (:func:`evaluate_network`, whose keys go to the top level of the JSON)."""
 
 
-def _run_section(name: str, cfg: Config, split: str, out_dir=None, precision: str = "auto") -> dict:
+def _run_section(name: str, cfg: Config, split: str, out_dir=None, precision: str = "auto",
+                 workers: int | None = None) -> dict:
     """One section's results as they go into the JSON file."""
     if name == "autoencoder":
         return {"autoencoder": evaluate_autoencoder(cfg, split)}
-    return evaluate_network(cfg, split, out_dir=out_dir, precision=precision)
+    return evaluate_network(cfg, split, out_dir=out_dir, precision=precision, workers=workers)
 
 
 def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
@@ -459,6 +522,8 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     parser.add_argument("--json", type=Path, help="JSON file to create or update with the results (after each section)")
     parser.add_argument("--out", type=Path,
                         help="folder for the figures and tables (default: <data root>/results/<preset>_<split>)")
+    parser.add_argument("--workers", type=positive_int, default=None,
+                        help="processes sharing the scenes (default: the CPU's cores, at most 2)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="the network's arithmetic: auto (bf16 with native bf16, else fp32), fp32, bf16 or int8 "
                              "(default auto; see csnap_lib.quantize)")
@@ -472,7 +537,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     _require_weights(cfg, ("ae",) if names == ["autoencoder"] else weights.KINDS)
     results = {}
     for name in names:
-        part = json_safe(_run_section(name, cfg, args.split, args.out, args.precision))
+        part = json_safe(_run_section(name, cfg, args.split, args.out, args.precision, args.workers))
         results.update(part)
         print(json.dumps(part, indent=2), flush=True)
         if args.json:

@@ -136,7 +136,7 @@ def test_evaluate_without_weights_stops_before_any_section_and_trains_nothing(on
 
 
 def test_evaluate_writes_each_section_to_json_as_it_completes(tmp_path, capsys, monkeypatch):
-    def second(cfg, split, out_dir=None, precision="auto"):
+    def second(cfg, split, out_dir=None, **kwargs):
         raise cli.UserError("the second section failed")
 
     monkeypatch.setattr(evaluate, "_require_weights", lambda *a, **k: None)

@@ -202,3 +202,18 @@ def test_cli_writes_the_centersnap_sections(tmp_path):
     assert 0 <= fitted["fitted"] <= fitted["matched_objects"]
     assert data["timing"]["scenes"] == CFG.data.n_test
     assert data["outputs"]["files"] == ["ap_direct.png", "ap_refined.png", "table.md"]
+
+
+def test_two_worker_processes_give_the_sequential_figures(tmp_path):
+    if not weights.trained_path(CFG, "net").exists() or not weights.trained_path(CFG, "ae").exists():
+        pytest.skip("tiny weights are trained by `make test` before the tests; run it once")
+    one = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path / "one", workers=1)
+    two = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path / "two", workers=2)
+    assert (one["timing"]["workers"], two["timing"]["workers"]) == (1, 2)
+    assert one["timing"]["detections"] == two["timing"]["detections"]
+    for name in ("direct", "refined"):
+        assert [one[name][k] for k in metrics.SUMMARY_KEYS] == pytest.approx([two[name][k] for k in metrics.SUMMARY_KEYS],
+                                                                                abs=1e-6, nan_ok=True)
+    assert one["reconstruction_refined"]["chamfer_mean"] == pytest.approx(two["reconstruction_refined"]["chamfer_mean"])
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path, workers=0)
