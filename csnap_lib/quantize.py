@@ -14,7 +14,7 @@ than the last points of accuracy (a live widget, a quick look):
 2. **Calibrate.** Observers record the range of every activation on a few training scenes (``calibration``),
    the same preprocessing the predictor uses.
 3. **Convert.** The observed ranges become the int8 scales. The result is cached under
-   ``<data root>/cache/int8``, keyed by the weights, so the next predictor loads it in a second or two.
+   ``<data root>/cache/int8``, keyed by the weights, so the next predictor skips the calibration.
 
 :func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere; int8 runs
 only when asked for, because it costs the refinement accuracy on cameras (docs/experiments.md, "int8
@@ -42,7 +42,7 @@ from .utils import atomic_write, cpu_has_bf16
 
 PRECISIONS = ("auto", "fp32", "bf16", "int8")
 PRECISION_ENV = "CSNAP_PRECISION"
-ENGINE = "fbgemm"  # PyTorch's x86 int8 kernels; the fastest of fbgemm, onednn and x86 on the AVX2 CPU measured
+ENGINE = "fbgemm"  # PyTorch's x86 int8 kernels; as fast as onednn within the spread (docs/experiments.md, "int8 inference")
 FLOAT_MODULES = ("backbone.depth_stem", "backbone.rgb_stem", "heads.predictors")  # kept fp32 (see above)
 CALIBRATION_SCENES = 16  # training scenes whose activations set the int8 scales
 CACHE_VERSION = 2  # bump when the quantization recipe changes: old cache files are then ignored
@@ -56,9 +56,11 @@ def int8_available() -> bool:
 def choose_precision(precision: str = "auto", device=None) -> str:
     """The inference path for ``precision`` on ``device``: ``"fp32"``, ``"bf16"`` or ``"int8"`` (notebook 08).
 
+    ``device`` is a str, a ``torch.device`` or None (CUDA when available, else the CPU).
+
     ``"auto"`` reads ``CSNAP_PRECISION`` first; unset, it is ``"bf16"`` on CUDA (autocast) and on CPUs with
-    native bf16, ``"fp32"`` otherwise. int8 is never automatic: it halves the network's time on an AVX2 CPU
-    but loses points after the refinement (docs/experiments.md, "int8 inference"). A ``ValueError`` names the
+    native bf16, ``"fp32"`` otherwise. int8 is never automatic: it cuts the network's time by a third to a half
+    on an AVX2 CPU but loses points after the refinement (docs/experiments.md, "int8 inference"). A ``ValueError`` names the
     problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and int8
     runs on the CPU only.
     """
@@ -116,7 +118,8 @@ class Int8CenterSnap(nn.Module):
         self.stride = fast.stride
 
     def inputs(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The checked, normalised, padded fp32 inputs of the int8 core (what calibration feeds it too)."""
+        """``rgb (B, 3, H, W)`` in [0, 1] and ``depth (B, 1, H, W)`` in metres, checked, normalised and padded
+        to a multiple of 32: the fp32 inputs of the int8 core (what calibration feeds it too)."""
         m = self.float_model
         m.check_inputs(rgb, depth)
         x, d = m.normalise(rgb.float(), depth.float())
@@ -156,7 +159,7 @@ def _converted(prepared) -> nn.Module:
 
 
 def weights_key(model: nn.Module) -> str:
-    """A short hex digest of ``model``'s parameters and buffers (names, shapes, values): the cache key."""
+    """16 hex digits digesting ``model``'s parameters and buffers (names, shapes, values): the cache key."""
     h = hashlib.blake2b(digest_size=8)
     for name, t in model.state_dict().items():
         h.update(name.encode())
@@ -166,8 +169,9 @@ def weights_key(model: nn.Module) -> str:
 
 
 def calibration_scenes(cfg: Config, n: int = CALIBRATION_SCENES, progress: bool = False) -> list[dict]:
-    """The first ``n`` training scenes of ``cfg``: from its train split when generated, else rendered into
-    ``<data root>/cache/calibration/<preset>`` (the same scenes: scene ``i`` depends on the seed and ``i``)."""
+    """The first ``n`` training scenes of ``cfg`` as ``dataset.load_scene`` dicts: from its train split when
+    generated, else rendered first into ``<data root>/cache/calibration/<preset>`` (the same scenes: scene ``i``
+    depends on the seed and ``i`` alone)."""
     train = split_dir(cfg.name, "train")
     files = sorted(train.glob("scene_*.npz"))[:n] if train.is_dir() else []
     if len(files) < n:
