@@ -86,10 +86,19 @@ def sample_camera(rng: np.random.Generator) -> np.ndarray:
     the three numbers of the jitter (notebook 03's checker replays them).
     """
     dist = rng.uniform(*CAMERA_DISTANCE_M)
-    elev = np.radians(rng.uniform(*CAMERA_ELEVATION_DEG))
+    elev = rng.uniform(*CAMERA_ELEVATION_DEG)
     azim = rng.uniform(0, 2 * np.pi)
     target = np.array([rng.normal(0, 0.04), rng.uniform(0.0, 0.06), rng.normal(0, 0.04)])
-    eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.sin(elev), np.cos(elev) * np.sin(azim)])
+    return camera_at(dist, elev, azim, target)
+
+
+def camera_at(distance_m: float, elevation_deg: float, azimuth_rad: float, target=(0.0, 0.03, 0.0)) -> np.ndarray:
+    """``T_cam_world`` (4, 4) of a camera ``distance_m`` metres from ``target`` (3,), ``elevation_deg`` above the
+    table plane, at ``azimuth_rad`` about the vertical, looking at ``target`` with the world's +y up (notebooks
+    03 and 09)."""
+    elev, target = np.radians(float(elevation_deg)), np.asarray(target, dtype=np.float64)
+    eye = target + float(distance_m) * np.array([np.cos(elev) * np.cos(azimuth_rad), np.sin(elev),
+                                                  np.cos(elev) * np.sin(azimuth_rad)])
     return geometry.look_at(eye, target, up=(0, 1, 0))
 
 

@@ -1,0 +1,105 @@
+"""Beyond the training cameras: accuracy as the camera moves away from the generator's range (notebook ``09``).
+
+The course's scenes are seen from ``scenes.CAMERA_DISTANCE_M`` and ``scenes.CAMERA_ELEVATION_DEG``. A user's
+camera may stand closer, farther, lower or higher. :func:`camera_sweep` renders test scenes (novel shapes)
+with the camera moved to one distance and elevation at a time, runs a predictor on them, and scores each
+setting with the NOCS metrics, so a plot shows where accuracy falls.
+
+A setting's scenes are the split's scene draws ``0..n-1`` (objects, colours, lights as in the split), with only
+the camera replaced: its azimuth comes from its own seeded draw and it looks at the table centre. A draw in
+which the moved camera sees no category object is left out (``scenes`` counts the ones kept).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import dataset, scenes
+from .config import Config
+from .evaluate import nocs_result, nocs_summary
+from .targets import min_pixels_at
+
+SWEEP_DISTANCES_M = (0.35, 0.55, 0.8, 1.05, 1.3, 1.6, 2.0)  # at SWEEP_ELEVATION_DEG
+SWEEP_ELEVATIONS_DEG = (10.0, 25.0, 45.0, 65.0, 80.0)  # at SWEEP_DISTANCE_M
+SWEEP_DISTANCE_M = 0.9  # inside the training range, for the elevation sweep
+SWEEP_ELEVATION_DEG = 45.0  # inside the training range, for the distance sweep
+FIGURES = ("iou50", "5deg5cm", "10deg10cm")
+
+
+def moved_scene(cfg: Config, split: str, index: int, distance_m: float, elevation_deg: float, renderer) -> dict | None:
+    """Scene draw ``index`` of ``split`` rendered from ``distance_m`` (m) and ``elevation_deg`` (degrees): the
+    arrays of a scene file, or None when the moved camera sees no category object."""
+    cats, distractors = dataset.instance_seeds(cfg, split)
+    rng = np.random.default_rng([cfg.scene_seed(split), int(index)])
+    spec = scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
+                               cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+    azimuth = np.random.default_rng([cfg.scene_seed(split), int(index), 1]).uniform(0, 2 * np.pi)
+    spec = dataclasses.replace(spec, T_cam_world=scenes.camera_at(distance_m, elevation_deg, azimuth))
+    arrays = dataset.render_spec(spec, renderer, rng)
+    return arrays if np.any(arrays["class_ids"] > 0) else None
+
+
+def sweep_settings(distances=SWEEP_DISTANCES_M, elevations=SWEEP_ELEVATIONS_DEG) -> list[tuple[str, float, float]]:
+    """The sweep's ``(which, distance_m, elevation_deg)`` settings: every distance at the middle elevation,
+    then every elevation at the middle distance."""
+    return ([("distance", float(d), SWEEP_ELEVATION_DEG) for d in distances]
+            + [("elevation", SWEEP_DISTANCE_M, float(e)) for e in elevations])
+
+
+def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test", settings=None,
+                 progress: bool = True) -> list[dict]:
+    """The NOCS figures of ``predictor`` (direct, no refinement) per camera setting (notebook 09).
+
+    ``settings`` are ``(which, distance_m, elevation_deg)`` tuples (default :func:`sweep_settings`); each is
+    scored on the first ``n_scenes`` scene draws of ``split``. Returns one dict per setting: ``which``,
+    ``distance_m``, ``elevation_deg``, ``in_training_range`` (bool), ``scenes``, ``objects`` and the
+    :data:`FIGURES` in % (None where a class had no object).
+    """
+    if int(n_scenes) < 1:
+        raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
+    from . import render  # OpenGL: loaded only where a scene is rendered
+
+    renderer = render.get_renderer(cfg.render.width, cfg.render.height)
+    mv = min_pixels_at(cfg.net.min_visible_pixels, cfg.render.height, cfg.render.width)
+    rows = []
+    settings = sweep_settings() if settings is None else list(settings)
+    for which, dist, elev in tqdm(settings, desc="camera sweep", disable=not progress):
+        results, objects = [], 0
+        for i in range(int(n_scenes)):
+            scene = moved_scene(cfg, split, i, dist, elev, renderer)
+            if scene is None:
+                continue
+            results.append(nocs_result(scene, predictor(scene["rgb"], scene["depth"], scene["K"]), mv))
+            objects += len(results[-1]["gt_class_ids"])
+        summary = nocs_summary(results)[0] if results else {}
+        rows.append({"which": which, "distance_m": dist, "elevation_deg": elev,
+                     "in_training_range": bool(scenes.CAMERA_DISTANCE_M[0] <= dist <= scenes.CAMERA_DISTANCE_M[1]
+                                               and scenes.CAMERA_ELEVATION_DEG[0] <= elev
+                                               <= scenes.CAMERA_ELEVATION_DEG[1]),
+                     "scenes": len(results), "objects": objects, **{k: summary.get(k) for k in FIGURES}})
+    return rows
+
+
+def plot_sweep(rows: list[dict], axes=None):
+    """Two panels of :func:`camera_sweep`'s ``rows``: the figures against the distance and against the elevation,
+    the training range shaded. Returns the matplotlib figure."""
+    import matplotlib.pyplot as plt  # pyplot only where a figure is drawn (the backend is the caller's)
+
+    if axes is None:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
+    fig = axes[0].figure
+    for ax, which, key, band, unit in ((axes[0], "distance", "distance_m", scenes.CAMERA_DISTANCE_M, "m"),
+                                       (axes[1], "elevation", "elevation_deg", scenes.CAMERA_ELEVATION_DEG, "deg")):
+        part = [r for r in rows if r["which"] == which]
+        ax.axvspan(*band, color="0.9", label="training cameras")
+        for name in FIGURES:
+            ax.plot([r[key] for r in part], [np.nan if r[name] is None else r[name] for r in part], "o-", label=name)
+        ax.set_xlabel(f"camera {which} ({unit})")
+        ax.set_ylabel("mAP (%)")
+        ax.set_ylim(0, 100)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig

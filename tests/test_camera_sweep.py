@@ -1,0 +1,58 @@
+"""``camera_sweep``: scenes seen from a moved camera, and the NOCS figures per camera setting."""
+
+import numpy as np
+import pytest
+from test_evaluate import gt_detections
+
+from csnap_lib import camera_sweep, render, scenes
+from csnap_lib.config import preset
+
+CFG = preset("tiny")
+
+
+def test_camera_at_is_the_sampled_camera():
+    rng = np.random.default_rng(3)
+    T = scenes.sample_camera(rng)
+    eye = -T[:3, :3].T @ T[:3, 3]  # the camera centre in the world
+    assert 0.55 - 0.1 <= np.linalg.norm(eye - [0, 0.03, 0]) <= 1.3 + 0.1
+    T2 = scenes.camera_at(1.0, 90.0 - 1e-6, 0.0)
+    assert np.allclose(-T2[:3, :3].T @ T2[:3, 3], [0.0, 1.03, 0.0], atol=1e-6)  # straight above the target
+
+
+def test_a_farther_camera_sees_the_same_objects_smaller_and_deeper():
+    renderer = render.get_renderer(CFG.render.width, CFG.render.height)
+    near = camera_sweep.moved_scene(CFG, "test", 0, 0.6, 45.0, renderer)
+    far = camera_sweep.moved_scene(CFG, "test", 0, 1.6, 45.0, renderer)
+    assert near is not None and far is not None
+    assert np.array_equal(near["shape_ids"], far["shape_ids"])  # the same draw, only the camera moved
+    assert np.median(far["T_cam_obj"][:, 2, 3]) > np.median(near["T_cam_obj"][:, 2, 3]) + 0.5
+    assert far["visible_pixels"].sum() < near["visible_pixels"].sum()
+
+
+def test_sweep_scores_a_perfect_and_an_empty_predictor():
+    settings = [("distance", 0.8, 45.0), ("elevation", 0.9, 80.0)]
+    perfect = camera_sweep.camera_sweep(lambda rgb, depth, K: gt_detections(_scene_of(depth)), CFG, n_scenes=2,
+                                        settings=settings, progress=False)
+    empty = camera_sweep.camera_sweep(lambda rgb, depth, K: [], CFG, n_scenes=2, settings=settings, progress=False)
+    assert [r["in_training_range"] for r in perfect] == [True, False]
+    assert all(r["scenes"] == 2 and r["objects"] > 0 for r in perfect)
+    assert all(r["iou50"] == 100.0 and r["10deg10cm"] == 100.0 for r in perfect)
+    assert all(r["iou50"] == 0.0 for r in empty)
+    fig = camera_sweep.plot_sweep(perfect)
+    assert len(fig.axes) == 2
+    with pytest.raises(ValueError, match="n_scenes"):
+        camera_sweep.camera_sweep(lambda *a: [], CFG, n_scenes=0, progress=False)
+
+
+_RENDERED: dict = {}
+
+
+def _scene_of(depth):
+    """The moved scene whose depth image this is (the perfect predictor looks its ground truth up)."""
+    if not _RENDERED:
+        renderer = render.get_renderer(CFG.render.width, CFG.render.height)
+        for dist, elev in ((0.8, 45.0), (0.9, 80.0)):
+            for i in range(2):
+                s = camera_sweep.moved_scene(CFG, "test", i, dist, elev, renderer)
+                _RENDERED[s["depth"].tobytes()] = s
+    return _RENDERED[np.asarray(depth, dtype=np.float32).tobytes()]
