@@ -22,8 +22,9 @@ from .config import Config
 from .evaluate import nocs_result, nocs_summary
 from .targets import min_pixels_at
 
-SWEEP_DISTANCES_M = (0.35, 0.55, 0.8, 1.05, 1.3, 1.6, 2.0)  # at SWEEP_ELEVATION_DEG
-SWEEP_ELEVATIONS_DEG = (10.0, 25.0, 45.0, 65.0, 80.0)  # at SWEEP_DISTANCE_M
+# the distances are swept at SWEEP_ELEVATION_DEG, the elevations at SWEEP_DISTANCE_M
+SWEEP_DISTANCES_M = (0.35, 0.55, 0.8, 1.05, 1.3, 1.6, 2.0)
+SWEEP_ELEVATIONS_DEG = (10.0, 25.0, 45.0, 65.0, 80.0)
 SWEEP_DISTANCE_M = 0.9  # inside the training range, for the elevation sweep
 SWEEP_ELEVATION_DEG = 45.0  # inside the training range, for the distance sweep
 FIGURES = ("iou50", "5deg5cm", "10deg10cm")
