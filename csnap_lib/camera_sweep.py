@@ -6,8 +6,10 @@ with the camera moved to one distance and elevation at a time, runs a predictor 
 setting with the NOCS metrics, so a plot shows where accuracy falls.
 
 A setting's scenes are the split's scene draws ``0..n-1`` (objects, colours, lights as in the split), with only
-the camera replaced: its azimuth comes from its own seeded draw and it looks at the table centre. A draw in
-which the moved camera sees no category object is left out (``scenes`` counts the ones kept).
+the camera replaced: its azimuth comes from its own seeded draw and it looks at a point 3 cm above the table
+centre. A draw in which the moved camera sees no category object is left out (``scenes`` counts the ones kept).
+The published 3D IoU favours objects far from the camera (notebook 09, section 1), so the sweep reports the
+exact IoU50 beside it, and 5deg10cm and 10deg5cm to tell rotation errors from translation errors.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ SWEEP_DISTANCES_M = (0.35, 0.55, 0.8, 1.05, 1.3, 1.6, 2.0)
 SWEEP_ELEVATIONS_DEG = (10.0, 25.0, 45.0, 65.0, 80.0)
 SWEEP_DISTANCE_M = 0.9  # inside the training range, for the elevation sweep
 SWEEP_ELEVATION_DEG = 45.0  # inside the training range, for the distance sweep
-FIGURES = ("iou50", "5deg5cm", "10deg10cm")
+FIGURES = ("iou50", "iou50_exact", "5deg5cm", "5deg10cm", "10deg5cm", "10deg10cm")
+PLOTTED = ("iou50_exact", "5deg10cm", "10deg5cm", "10deg10cm")
 
 
 def moved_scene(cfg: Config, split: str, index: int, distance_m: float, elevation_deg: float, renderer) -> dict | None:
@@ -52,12 +55,15 @@ def sweep_settings(distances=SWEEP_DISTANCES_M, elevations=SWEEP_ELEVATIONS_DEG)
 
 def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test", settings=None,
                  progress: bool = True) -> list[dict]:
-    """The NOCS figures of ``predictor`` (direct, no refinement) per camera setting (notebook 09).
+    """The NOCS figures of ``predictor`` (as it predicts, no refinement) per camera setting (notebook 09).
 
-    ``settings`` are ``(which, distance_m, elevation_deg)`` tuples (default :func:`sweep_settings`); each is
-    scored on the first ``n_scenes`` scene draws of ``split``. Returns one dict per setting: ``which``,
-    ``distance_m``, ``elevation_deg``, ``in_training_range`` (bool), ``scenes``, ``objects`` and the
-    :data:`FIGURES` in % (None where a class had no object).
+    Why: a user's camera is not the generator's, and this shows how far from the training cameras the
+    network still works. ``predictor`` is any callable ``(rgb, depth, K) -> detections`` (an
+    ``inference.Predictor`` brings its own precision). ``settings`` are ``(which, distance_m, elevation_deg)``
+    tuples (default :func:`sweep_settings`); each is scored on the first ``n_scenes`` scene draws of ``split``.
+    Returns one dict per setting: ``which``, ``distance_m``, ``elevation_deg``, ``in_training_range`` (bool),
+    ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact 3D IoU; None where
+    no scene was kept).
     """
     if int(n_scenes) < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
@@ -76,6 +82,8 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
             results.append(nocs_result(scene, predictor(scene["rgb"], scene["depth"], scene["K"]), mv))
             objects += len(results[-1]["gt_class_ids"])
         summary = nocs_summary(results)[0] if results else {}
+        if results:
+            summary["iou50_exact"] = nocs_summary(results, "exact")[0]["iou50"]
         rows.append({"which": which, "distance_m": dist, "elevation_deg": elev,
                      "in_training_range": bool(scenes.CAMERA_DISTANCE_M[0] <= dist <= scenes.CAMERA_DISTANCE_M[1]
                                                and scenes.CAMERA_ELEVATION_DEG[0] <= elev
@@ -85,8 +93,8 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
 
 
 def plot_sweep(rows: list[dict], axes=None):
-    """Two panels of :func:`camera_sweep`'s ``rows``: the figures against the distance and against the elevation,
-    the training range shaded. Returns the matplotlib figure."""
+    """Two panels of :func:`camera_sweep`'s ``rows``: the :data:`PLOTTED` figures against the distance and
+    against the elevation, the training range shaded. Returns the matplotlib figure."""
     import matplotlib.pyplot as plt  # pyplot only where a figure is drawn (the backend is the caller's)
 
     if axes is None:
@@ -96,7 +104,7 @@ def plot_sweep(rows: list[dict], axes=None):
                                        (axes[1], "elevation", "elevation_deg", scenes.CAMERA_ELEVATION_DEG, "deg")):
         part = [r for r in rows if r["which"] == which]
         ax.axvspan(*band, color="0.9", label="training cameras")
-        for name in FIGURES:
+        for name in PLOTTED:
             ax.plot([r[key] for r in part], [np.nan if r[name] is None else r[name] for r in part], "o-", label=name)
         ax.set_xlabel(f"camera {which} ({unit})")
         ax.set_ylabel("mAP (%)")

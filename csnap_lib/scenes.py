@@ -93,9 +93,10 @@ def sample_camera(rng: np.random.Generator) -> np.ndarray:
 
 
 def camera_at(distance_m: float, elevation_deg: float, azimuth_rad: float, target=(0.0, 0.03, 0.0)) -> np.ndarray:
-    """``T_cam_world`` (4, 4) of a camera ``distance_m`` metres from ``target`` (3,), ``elevation_deg`` above the
-    table plane, at ``azimuth_rad`` about the vertical, looking at ``target`` with the world's +y up (notebooks
-    03 and 09)."""
+    """``T_cam_world`` (4, 4) of a camera ``distance_m`` metres from ``target`` (3,), world metres, default 3 cm
+    above the table centre; ``elevation_deg`` above the table plane, at ``azimuth_rad`` about the vertical,
+    looking at ``target`` with the world's +y up. One place for the camera's geometry: :func:`sample_camera`
+    draws its arguments, the camera sweep sets them (notebook 09)."""
     elev, target = np.radians(float(elevation_deg)), np.asarray(target, dtype=np.float64)
     eye = target + float(distance_m) * np.array([np.cos(elev) * np.cos(azimuth_rad), np.sin(elev),
                                                   np.cos(elev) * np.sin(azimuth_rad)])

@@ -36,7 +36,7 @@ def test_sweep_scores_a_perfect_and_an_empty_predictor():
     empty = camera_sweep.camera_sweep(lambda rgb, depth, K: [], CFG, n_scenes=2, settings=settings, progress=False)
     assert [r["in_training_range"] for r in perfect] == [True, False]
     assert all(r["scenes"] == 2 and r["objects"] > 0 for r in perfect)
-    assert all(r["iou50"] == 100.0 and r["10deg10cm"] == 100.0 for r in perfect)
+    assert all(r["iou50"] == 100.0 and r["iou50_exact"] == 100.0 and r["10deg10cm"] == 100.0 for r in perfect)
     assert all(r["iou50"] == 0.0 for r in empty)
     fig = camera_sweep.plot_sweep(perfect)
     assert len(fig.axes) == 2
