@@ -36,10 +36,8 @@ PLOTTED = ("iou50_exact", "5deg10cm", "10deg5cm", "10deg10cm")
 def moved_scene(cfg: Config, split: str, index: int, distance_m: float, elevation_deg: float, renderer) -> dict | None:
     """Scene draw ``index`` of ``split`` rendered from ``distance_m`` (m) and ``elevation_deg`` (degrees): the
     arrays of a scene file, or None when the moved camera sees no category object."""
-    cats, distractors = dataset.instance_seeds(cfg, split)
     rng = np.random.default_rng([cfg.scene_seed(split), int(index)])
-    spec = scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
-                               cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+    spec = dataset.sample_spec(cfg, split, rng)
     azimuth = np.random.default_rng([cfg.scene_seed(split), int(index), 1]).uniform(0, 2 * np.pi)
     spec = dataclasses.replace(spec, T_cam_world=scenes.camera_at(distance_m, elevation_deg, azimuth))
     arrays = dataset.render_spec(spec, renderer, rng)

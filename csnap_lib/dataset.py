@@ -147,16 +147,22 @@ def render_spec(spec: "scenes.SceneSpec", renderer, rng: np.random.Generator) ->
     }
 
 
+def sample_spec(cfg: Config, split: str, rng: np.random.Generator) -> "scenes.SceneSpec":
+    """One scene draw of ``split`` from ``rng``: ``scenes.sample_scene`` with the split's instances and ``cfg``'s
+    image size and object counts (notebook 03; the camera sweep of notebook 09 moves its camera)."""
+    cats, distractors = instance_seeds(cfg, split)
+    return scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
+                               cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+
+
 def make_scene(cfg: Config, split: str, index: int, seed: int, renderer) -> dict:
     """Scene ``index`` of a split: drawn from ``default_rng([seed, index])``, rendered, with ground truth.
 
     A draw in which no category object is visible is redrawn from the same generator.
     """
-    cats, distractors = instance_seeds(cfg, split)
     rng = np.random.default_rng([int(seed), int(index)])
     for _ in range(20):
-        spec = scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
-                                   cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+        spec = sample_spec(cfg, split, rng)
         arrays = render_spec(spec, renderer, rng)
         if np.any(arrays["class_ids"] > 0):
             return arrays

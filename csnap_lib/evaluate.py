@@ -33,7 +33,7 @@ from .inference import Predictor
 from .losses import chamfer_distance
 from .models.autoencoder import reconstruct
 from .paths import REPO_ROOT, data_root, ensure_dir
-from .quantize import PRECISIONS
+from .quantize import PRECISIONS, choose_precision
 from .targets import min_pixels_at
 from .utils import atomic_write
 from .viz.metrics_plots import plot_ap_curves
@@ -176,8 +176,9 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     if predictor is None:
         _require_weights(cfg)
     if workers > 1:
-        run, used = _parallel_run(files, cfg, precision, refine_poses, fit_shapes, workers, progress,
-                                  f"evaluating {cfg.name}/{split}")
+        run = _parallel_run(files, cfg, precision, refine_poses, fit_shapes, workers, progress,
+                            f"evaluating {cfg.name}/{split}")
+        used = choose_precision(precision)  # what each worker's Predictor.from_cache resolves it to
     else:
         predictor = Predictor.from_cache(cfg, precision=precision) if predictor is None else predictor
         used = getattr(predictor, "precision", None)
@@ -233,21 +234,19 @@ def _eval_worker_scene(path: str) -> "_SplitRun":
     """One scene evaluated in a worker: its own :class:`_SplitRun`."""
     w, run = _EVAL_WORKER, _SplitRun()
     run.add_scene(dataset.load_scene(path), w["predictor"], w["cfg"], w["refine_poses"], w["decoder"])
-    run.precision = w["predictor"].precision
     return run
 
 
 def _parallel_run(files, cfg: Config, precision: str, refine_poses: bool, fit_shapes: bool, workers: int,
-                  progress: bool, desc: str) -> tuple["_SplitRun", str | None]:
-    """The scenes ``files`` evaluated by ``workers`` processes, merged in order; and the precision they ran."""
-    run, used = _SplitRun(), None
+                  progress: bool, desc: str) -> "_SplitRun":
+    """The scenes ``files`` evaluated by ``workers`` processes, merged in order."""
+    run = _SplitRun()
     ctx = dataset.pool_context()
     with ctx.Pool(workers, initializer=_eval_worker_init, initargs=(cfg, precision, refine_poses, fit_shapes)) as pool:
         for part in tqdm(pool.imap(_eval_worker_scene, [str(f) for f in files], chunksize=2), total=len(files),
                          desc=desc, disable=not progress):
             run.merge(part)
-            used = part.precision
-    return run, used
+    return run
 
 
 class _SplitRun:
@@ -259,7 +258,6 @@ class _SplitRun:
         self.canon_ref, self.cam_ref, self.n_fitted = [], [], 0
         self.t_net = self.t_rec = self.t_ref = 0.0
         self.n_ref = 0
-        self.precision = None  # the network's precision, set by a worker process
 
     def add_scene(self, scene: dict, predictor, cfg: Config, refine_poses: bool, decoder) -> None:
         """Predict one scene, refine (when asked) and keep its results and its matched objects' clouds."""

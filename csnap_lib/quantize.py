@@ -120,11 +120,8 @@ class Int8CenterSnap(nn.Module):
     def inputs(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``rgb (B, 3, H, W)`` in [0, 1] and ``depth (B, 1, H, W)`` in metres, checked, normalised and padded
         to a multiple of 32: the fp32 inputs of the int8 core (what calibration feeds it too)."""
-        m = self.float_model
-        m.check_inputs(rgb, depth)
-        x, d = m.normalise(rgb.float(), depth.float())
-        cl = torch.channels_last
-        return m.pad(x).contiguous(memory_format=cl), m.pad(d).contiguous(memory_format=cl)
+        x, d = self.float_model.backbone_inputs(rgb, depth)
+        return x.contiguous(memory_format=torch.channels_last), d.contiguous(memory_format=torch.channels_last)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         maps = self.core(*self.inputs(rgb, depth))

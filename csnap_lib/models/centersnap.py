@@ -125,12 +125,18 @@ class CenterSnap(nn.Module):
         return F.pad(x, (0, pw, 0, ph), mode="replicate") if (ph or pw) else x
 
     # ---- forward
+    def backbone_inputs(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``rgb (B, 3, H, W)`` in [0, 1] and ``depth (B, 1, H, W)`` in metres, checked, normalised in fp32 (depth
+        in bf16 would lose millimetres) and padded to a multiple of 32: what the backbone reads."""
+        self.check_inputs(rgb, depth)
+        x_rgb, x_d = self.normalise(rgb.float(), depth.float())
+        return self.pad(x_rgb), self.pad(x_d)
+
     def features(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         """The backbone's feature maps (``C2``-``C5``, ``P3``-``P5``) of the padded, normalised input."""
-        self.check_inputs(rgb, depth)
-        x_rgb, x_d = self.normalise(rgb.float(), depth.float())  # in fp32: depth in bf16 would lose mm
+        x_rgb, x_d = self.backbone_inputs(rgb, depth)
         dtype = self.backbone.rgb_stem.conv[0].weight.dtype  # bf16 for an inference_model, else fp32
-        return self.backbone(self.pad(x_rgb).to(dtype), self.pad(x_d).to(dtype))
+        return self.backbone(x_rgb.to(dtype), x_d.to(dtype))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         """All output maps, float32, cropped to ``(H/8, W/8)`` (see the module docstring)."""

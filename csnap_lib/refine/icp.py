@@ -323,6 +323,7 @@ def _stats(pb: _IcpProblem, Rm, tm):
     return int(len(i)), (float(np.sqrt(np.mean(r**2))) if r.size else float("nan"))
 
 
+ICP_ITERATIONS = 10  # updates of one refine_pose run (and of each yaw search start)
 _COST_SAMPLE = 800  # observed points the pose score uses (between this and twice this many)
 _MAX_ROT_STEP = np.radians(5.0)  # trust region of one update's rotation (rad)
 
@@ -422,7 +423,7 @@ def _chosen(pb: _IcpProblem | None, R0, t0, cost0: float, st: _IcpState, max_rot
     return _PoseFit(pb, R0, t0, Rb, tb, st.converged, bool(cost < cost0), cost0, st, max_rotation_deg)
 
 
-def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
+def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIONS, crop_margin: float = 1.2,
               max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
               exclude_mask=None, history: list | None = None, model: _Model | None = None) -> _PoseFit:
     """:func:`refine_pose` (the same arguments and defaults) up to its statistics, which :func:`_refine_result`
@@ -462,7 +463,7 @@ def _refine_result(fit: _PoseFit) -> RefineResult:
     return RefineResult(fit.R.copy(), fit.t.copy(), n_in, rmse0, rmse, fit.converged, fit.accepted)
 
 
-def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = 10, crop_margin: float = 1.2,
+def refine_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIONS, crop_margin: float = 1.2,
                 max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
                 exclude_mask=None, history: list | None = None) -> RefineResult:
     """Refine one detection's rotation and translation by point-to-plane ICP against the depth (notebook 10).

@@ -18,7 +18,18 @@ import numpy as np
 
 from .. import geometry
 from .depth import _check_depth_k, _observed_points
-from .icp import RefineResult, _fit_pose, _huber, _Model, _model, _pose_terms, _refine_result, _resume_fit
+from .icp import (
+    _COST_SAMPLE,
+    ICP_ITERATIONS,
+    RefineResult,
+    _fit_pose,
+    _huber,
+    _Model,
+    _model,
+    _pose_terms,
+    _refine_result,
+    _resume_fit,
+)
 
 # the classes without a symmetry about the up axis: camera, laptop, mug
 YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
@@ -63,7 +74,7 @@ def _turn_scorer(model: _Model, base: RefineResult, d, Kc, exclude_mask, free_sp
     if observed is None or len(observed[0]) < 20:
         return None
     Q, N = observed[:2]
-    stride = max(1, len(Q) // 800)
+    stride = max(1, len(Q) // _COST_SAMPLE)  # the same sample size as the ICP's pose score
     return _TurnScorer(model, Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
 
 
@@ -131,7 +142,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
 
     order = np.argsort([_turn_score(e, f, informative) for e, f in zip(each, free, strict=True)], kind="stable")
     picks = [int(k) for k in order if k != 0][:int(candidates)]
-    iterations = int(kwargs.pop("iterations", 10))
+    iterations = int(kwargs.pop("iterations", ICP_ITERATIONS))
     short = min(iterations, int(screen_iterations)) if screen_iterations is not None else iterations
     fits = [_fit_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, model=model, iterations=short,
                       **kwargs) for k in picks]  # the turns' ICP, their statistics left for the chosen one
