@@ -37,6 +37,13 @@ At another image size they scale with the image area (``targets.min_pixels_at``)
 """
 
 
+FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd"}}
+"""Fields added after weights were shipped, with the value that means "as before".
+
+:meth:`Config.fingerprint` leaves a field out while it holds this value, so adding it kept every key.
+"""
+
+
 def check_split(split: str) -> str:
     """Return ``split`` if it is one of :data:`SPLITS`, else raise a ``ValueError`` naming the three.
 
@@ -153,6 +160,8 @@ class NetConfig:
     scale_unit_m: float = 0.01
     depth_unit_m: float = 0.01  # loss unit of the auxiliary depth
     seed: int = 0
+    inputs: str = "rgbd"  # what the backbone reads: "rgbd" (the paper's network), "rgb" or "depth" (the input
+    # rows of the paper's Table III ablation; csnap_lib.ablation, notebook 07)
 
     def __post_init__(self):
         # models.centersnap.CenterSnap builds its heads at stride 8 and refuses another output_stride
@@ -160,6 +169,9 @@ class NetConfig:
             raise ValueError(f"NetConfig.output_stride must be 8: the CenterSnap network's heads are built at "
                              f"stride 8 (models.centersnap.CenterSnap refuses other values), "
                              f"got {self.output_stride!r}")
+        if self.inputs not in ("rgbd", "rgb", "depth"):  # models.backbone.INPUTS
+            raise ValueError(f"NetConfig.inputs must be 'rgbd', 'rgb' or 'depth' (the images the backbone reads), "
+                             f"got {self.inputs!r}")
         # targets.heatmap_targets knows these two heatmap rules only
         if self.heatmap_mode not in ("scale", "mask_cov"):
             raise ValueError(f"NetConfig.heatmap_mode must be 'scale' or 'mask_cov' (the two rules of "
@@ -210,6 +222,10 @@ class Config:
     def fingerprint(self, *sections: str) -> str:
         """A short hash of the named sections (all when none given), used to key cached weights."""
         d = self.to_dict()
+        for section, fields in FINGERPRINT_NEUTRAL.items():
+            for name, neutral in fields.items():
+                if d[section][name] == neutral:
+                    del d[section][name]
         picked = {k: d[k] for k in (sections or d.keys())}
         blob = json.dumps(picked, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:10]

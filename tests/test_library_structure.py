@@ -28,7 +28,7 @@ CHAIN = [  # docs/library.md, top to bottom: a module imports only modules of ea
     {"metrics"},
     {"viz"},
     {"evaluate"},
-    {"bench", "camera_sweep", "environment", "exercises", "train.cli", "__main__", "__init__"},  # the top
+    {"ablation", "bench", "camera_sweep", "environment", "exercises", "train.cli", "__main__", "__init__"},  # the top
 ]
 MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 80

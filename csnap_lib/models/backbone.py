@@ -19,6 +19,9 @@ The two stems together replace ResNet18's own 64-channel stem, so ``layer1`` onw
 ([2, 2, 2, 2] BasicBlocks of 64/128/256/512 channels). The pyramid keeps the levels the stride-8 heads read
 (P3-P5); the official code also builds P2 for its full-resolution heads.
 
+``inputs="rgb"`` or ``"depth"`` (``NetConfig.inputs``, the paper's Table III input ablation) keeps one stem of
+``2 C_s`` channels, so ``layer1`` onwards is unchanged and the other image is ignored (notebook 07).
+
 Paper vs. code: the official code (``simnet/lib/net/models/panoptic_backbone.py``) uses a *bottleneck* ResNet with the
 ResNet-50 layout [3, 4, 6, 3] at reduced width (about 4.2 M backbone parameters), a 1-channel depth stem
 with a dilated residual block, and P2-P5. The course implements the paper's ResNet18, in plain torch
@@ -93,17 +96,25 @@ class FPN(nn.Module):
         return [out(m) for out, m in zip(self.output, merged)]  # [P3, P4, P5]
 
 
+INPUTS = ("rgbd", "rgb", "depth")  # what the backbone reads: both images (the course), or one (ablation)
+
+
 class ResNet18FPN(nn.Module):
     """RGB stem + depth stem -> ResNet18 -> FPN (see the module docstring for the shapes) (notebook 05).
 
     ``forward(rgb, depth)`` takes *normalised* inputs ``(B, 3, H, W)`` and ``(B, 1, H, W)`` with ``H, W``
     divisible by 32 and returns the dict ``{"C2", "C3", "C4", "C5", "P3", "P4", "P5"}`` of feature maps.
+    ``inputs`` (one of :data:`INPUTS`) says which images it reads; with one, the other stem is ``None``.
     """
 
-    def __init__(self, stem_channels: int = 32, fpn_channels: int = 64):
+    def __init__(self, stem_channels: int = 32, fpn_channels: int = 64, inputs: str = "rgbd"):
         super().__init__()
-        self.rgb_stem = Stem(3, stem_channels)
-        self.depth_stem = Stem(1, stem_channels)
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
+        self.inputs = inputs
+        one = 1 if inputs == "rgbd" else 2  # a single stem is twice as wide, so layer1 sees 2 C_s channels
+        self.rgb_stem = Stem(3, one * stem_channels) if inputs != "depth" else None
+        self.depth_stem = Stem(1, one * stem_channels) if inputs != "rgb" else None
         self.layer1 = make_stage(2 * stem_channels, 64, 2, 1)  # C2, stride 4
         self.layer2 = make_stage(64, 128, 2, 2)  # C3, stride 8
         self.layer3 = make_stage(128, 256, 2, 2)  # C4, stride 16
@@ -113,7 +124,10 @@ class ResNet18FPN(nn.Module):
         init_weights(self)
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
-        x = torch.cat([self.rgb_stem(rgb), self.depth_stem(depth)], dim=1)  # (B, 2 C_s, H/4, W/4)
+        if self.inputs == "rgbd":
+            x = torch.cat([self.rgb_stem(rgb), self.depth_stem(depth)], dim=1)  # (B, 2 C_s, H/4, W/4)
+        else:  # the input ablation: one stem of 2 C_s channels
+            x = self.rgb_stem(rgb) if self.inputs == "rgb" else self.depth_stem(depth)
         c2 = self.layer1(x)  # (B, 64, H/4, W/4)
         c3 = self.layer2(c2)  # (B, 128, H/8, W/8)
         c4 = self.layer3(c3)  # (B, 256, H/16, W/16)

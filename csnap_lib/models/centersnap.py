@@ -81,7 +81,7 @@ class CenterSnap(nn.Module):
             check_code_size(cfg.ae.latent_dim)
         net = _net(cfg)
         self.stride = net.output_stride  # 8: NetConfig refuses any other (the heads are built at stride 8)
-        self.backbone = ResNet18FPN(net.stem_channels, net.fpn_channels)
+        self.backbone = ResNet18FPN(net.stem_channels, net.fpn_channels, net.inputs)
         c, hc = net.fpn_channels, net.head_channels
         self.heatmap_head = MergeHead(c, hc, 1)
         self.facing_bins = check_bins(net.facing_bins)
@@ -135,7 +135,7 @@ class CenterSnap(nn.Module):
     def features(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
         """The backbone's feature maps (``C2``-``C5``, ``P3``-``P5``) of the padded, normalised input."""
         x_rgb, x_d = self.backbone_inputs(rgb, depth)
-        dtype = self.backbone.rgb_stem.conv[0].weight.dtype  # bf16 for an inference_model, else fp32
+        dtype = self.backbone.layer1[0].conv1[0].weight.dtype  # bf16 for an inference_model, else fp32
         return self.backbone(x_rgb.to(dtype), x_d.to(dtype))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> dict:
@@ -267,7 +267,7 @@ def parameter_table(model: CenterSnap) -> dict:
              "layer3": b.layer3, "layer4": b.layer4, "fpn": b.fpn, "heatmap_head": model.heatmap_head,
              "params_head": model.params_head, "depth_head": model.depth_head,
              "semantic_head": model.semantic_head}
-    table = {name: count_parameters(m) for name, m in parts.items()}
+    table = {name: count_parameters(m) for name, m in parts.items() if m is not None}  # one stem: input ablation
     table["total"] = count_parameters(model)
     return table
 
