@@ -11,7 +11,9 @@ which the RGB row must not see). The rows that apply to generated data (:data:`R
 
 Run it with ``python -m csnap_lib.ablation --preset course --epochs 2 --json results/ablation_course.json``.
 A row whose weights exist is not trained again, and an interrupted training resumes from its checkpoint;
-the JSON is rewritten after every row. :func:`ablation_table` prints it next to the paper's rows.
+the JSON is rewritten after every row. :func:`ablation_table` prints it next to the paper's rows. The course
+ships its own run's JSON beside the shipped weights (:func:`shipped_path`), so notebook 07 shows it without
+training.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from . import weights
 from .config import Config, preset
 from .evaluate import evaluate_network
 from .inference import Predictor
-from .paths import data_root
+from .paths import data_root, shipped_weights_dir
 from .train.network import train_network
 from .utils import atomic_write, cpu_info
 
@@ -38,6 +40,7 @@ ROWS = {  # name -> (input, auxiliary depth loss, NetConfig changes)
     "rgbd": ("RGB-D", True, {}),
 }
 FIGURES = ("iou25", "iou50", "5deg10cm", "10deg10cm", "5deg5cm")  # the paper's Table III columns, then 5deg5cm
+PAPER_FIGURES = FIGURES[:4]  # the figures the paper's Table III reports
 PAPER_ROWS = {  # Table III rows 4-7 (NOCS Real-test, CAMERA-train then REAL-train fine-tuning); CD in 1e-2
     "rgb": {"cd": 0.20, "iou25": 63.7, "iou50": 31.5, "5deg10cm": 8.3, "10deg10cm": 30.1},
     "depth": {"cd": 0.15, "iou25": 74.2, "iou50": 66.7, "5deg10cm": 30.2, "10deg10cm": 63.2},
@@ -124,6 +127,31 @@ def ablation_table(result: dict) -> str:
         lines.append(f"| paper | {r['input']} | {daux} | {p['cd']:.2f} | "
                      + " | ".join(f"{p[k]:.1f}" if k in p else "-" for k in FIGURES) + " |")
     return "\n".join(lines)
+
+
+def shipped_path(preset_name: str = "course") -> Path:
+    """``data_small/weights/ablation_<preset>.json``: the course's own ablation run, shipped (notebook 07)."""
+    return shipped_weights_dir() / f"ablation_{preset_name}.json"
+
+
+def load_result(path=None) -> dict:
+    """An ablation JSON (default: the shipped course run, :func:`shipped_path`) as a dict; a
+    ``FileNotFoundError`` says how to make one."""
+    path = Path(path) if path is not None else shipped_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: run python -m csnap_lib.ablation --json {path}")
+    return json.loads(path.read_text())
+
+
+def ranking(result: dict, figure: str) -> tuple[list, list]:
+    """The rows of ``result`` from best to worst by ``figure`` (one of :data:`PAPER_FIGURES`): ``(ours, paper's)``,
+    two lists of row names, to compare the orderings."""
+    if figure not in PAPER_FIGURES:
+        raise ValueError(f"figure must be one of {PAPER_FIGURES} (the paper's columns), got {figure!r}")
+    rows = list(result["rows"])
+    ours = sorted(rows, key=lambda r: -result["rows"][r]["direct"][figure])
+    paper = sorted(rows, key=lambda r: -PAPER_ROWS[r][figure])
+    return ours, paper
 
 
 def main(argv=None) -> None:

@@ -70,5 +70,12 @@ def test_run_ablation_writes_each_row_and_the_table(data_root, tmp_path):
         assert set(row["direct"]) == set(ablation.FIGURES)
     table = ablation.ablation_table(result).splitlines()
     assert len(table) == 2 + 2 * 2 and table[2].startswith("| ours | RGB |") and "| 63.7 |" in table[3]
+    ours, paper = ablation.ranking(result, "iou50")
+    assert sorted(ours) == ["rgb", "rgbd"] and paper == ["rgbd", "rgb"]
+    with pytest.raises(ValueError, match="figure must be one of"):
+        ablation.ranking(result, "5deg5cm")
+    assert ablation.load_result(path) == result
+    with pytest.raises(FileNotFoundError, match="python -m csnap_lib.ablation"):
+        ablation.load_result(tmp_path / "none.json")
     # a capped run is kept apart from the row's real weights
     assert not weights.trained_path(ablation.row_config(SMALL, "rgb", 1), "net").exists()
