@@ -80,7 +80,7 @@ def run_row(cfg: Config, row: str, epochs: int, progress: bool = True, max_steps
     model, payload = weights.load_network(path, c)
     history = payload["history"]
     steps, train_s = int(history["step"][-1]), float(history["time_s"][-1])
-    predictor = Predictor(model, weights.load(c, "ae")[0], c, precision="fp32")
+    predictor = Predictor(model, weights.load(c, "ae")[0], c, precision="fp32", score="heatmap")  # the paper's ranking
     out = evaluate_network(c, "test", progress=progress, refine_poses=False, predictor=predictor,
                            max_scenes=max_scenes, out_dir=data_root() / "results" / f"ablation_{cfg.name}_{row}")
     inputs, daux, _ = ROWS[row]

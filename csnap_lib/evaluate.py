@@ -29,7 +29,7 @@ from . import dataset, geometry, metrics, refine, shapes, weights
 from .cli import output_dir_problem, output_file_problem, positive_int, run_cli
 from .config import PRESET_NAMES, SPLITS, Config, preset
 from .geometry import CLASS_NAMES, canonical_to_camera
-from .inference import Predictor
+from .inference import SCORE_MODES, Predictor
 from .losses import chamfer_distance
 from .models.autoencoder import reconstruct
 from .paths import REPO_ROOT, data_root, ensure_dir
@@ -153,7 +153,8 @@ def default_out_dir(cfg: Config, split: str) -> Path:
 
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,
                      max_scenes: int | None = None, predictor=None, fit_shapes: bool = True,
-                     refine_poses: bool = True, precision: str = "auto", workers: int | None = None) -> dict:
+                     refine_poses: bool = True, precision: str = "auto", workers: int | None = None,
+                     score: str = "heatmap_class") -> dict:
     """NOCS mAP (direct, refined, exact IoU), Chamfer distances and timings on a split (notebooks 09, 10).
 
     Returns ``{"direct", "refined", "direct_exact_iou", "reconstruction", "reconstruction_refined", "timing"}``;
@@ -169,6 +170,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     Without a ``predictor`` the scenes are shared among ``workers`` processes (default: up to 2, the CPU's
     cores), one torch thread each: the refinement runs on one core, so two processes take about half the
     time. The results are merged in scene order; ``timing``'s per-image times are then those of a worker.
+    ``score`` is the loaded predictor's ranking (``inference.SCORE_MODES``; ``"heatmap"``: the official code's).
     """
     start = time.perf_counter()
     files = sorted(dataset.ensure_split(cfg, split, progress=progress).glob("scene_*.npz"))[:max_scenes]
@@ -176,11 +178,11 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     if predictor is None:
         _require_weights(cfg)
     if workers > 1:
-        run = _parallel_run(files, cfg, precision, refine_poses, fit_shapes, workers, progress,
+        run = _parallel_run(files, cfg, (precision, score), refine_poses, fit_shapes, workers, progress,
                             f"evaluating {cfg.name}/{split}")
         used = choose_precision(precision)  # what each worker's Predictor.from_cache resolves it to
     else:
-        predictor = Predictor.from_cache(cfg, precision=precision) if predictor is None else predictor
+        predictor = Predictor.from_cache(cfg, precision=precision, score=score) if predictor is None else predictor
         used = getattr(predictor, "precision", None)
         decoder = getattr(predictor, "autoencoder", None) if fit_shapes and refine_poses else None
         run = _SplitRun()
@@ -200,6 +202,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
         out["reconstruction_refined"] = {**run.chamfers(run.canon_ref, run.cam_ref), "fitted": run.n_fitted}
     n = max(len(files), 1)
     out["timing"] = {"scenes": len(files), "precision": used, "workers": workers,
+                     "score": getattr(predictor, "score", None) if workers == 1 else score,
                      "total_s": time.perf_counter() - start,
                      "network_ms_mean": run.t_net / n, "reconstruction_ms_mean": run.t_rec / n,
                      "detections": run.n_ref} | ({"refine_ms_per_object": run.t_ref / max(run.n_ref, 1)}
@@ -222,10 +225,12 @@ def _worker_count(workers, predictor, n_files: int) -> int:
 _EVAL_WORKER: dict = {}  # one evaluation worker process's predictor and settings
 
 
-def _eval_worker_init(cfg: Config, precision: str, refine_poses: bool, fit_shapes: bool) -> None:
-    """Set up an evaluation process: one torch thread (the other worker has the other core), the predictor."""
+def _eval_worker_init(cfg: Config, arithmetic: tuple, refine_poses: bool, fit_shapes: bool) -> None:
+    """Set up an evaluation process: one torch thread (the other worker has the other core), the predictor
+    with ``arithmetic = (precision, score)``."""
     torch.set_num_threads(1)
-    predictor = Predictor.from_cache(cfg, precision=precision)
+    precision, score = arithmetic
+    predictor = Predictor.from_cache(cfg, precision=precision, score=score)
     decoder = predictor.autoencoder if fit_shapes and refine_poses else None
     _EVAL_WORKER.update(cfg=cfg, predictor=predictor, refine_poses=refine_poses, decoder=decoder)
 
@@ -237,12 +242,13 @@ def _eval_worker_scene(path: str) -> "_SplitRun":
     return run
 
 
-def _parallel_run(files, cfg: Config, precision: str, refine_poses: bool, fit_shapes: bool, workers: int,
+def _parallel_run(files, cfg: Config, arithmetic: tuple, refine_poses: bool, fit_shapes: bool, workers: int,
                   progress: bool, desc: str) -> "_SplitRun":
-    """The scenes ``files`` evaluated by ``workers`` processes, merged in order."""
+    """The scenes ``files`` evaluated by ``workers`` processes (predictors of ``arithmetic = (precision,
+    score)``), merged in order."""
     run = _SplitRun()
     ctx = dataset.pool_context()
-    with ctx.Pool(workers, initializer=_eval_worker_init, initargs=(cfg, precision, refine_poses, fit_shapes)) as pool:
+    with ctx.Pool(workers, initializer=_eval_worker_init, initargs=(cfg, arithmetic, refine_poses, fit_shapes)) as pool:
         for part in tqdm(pool.imap(_eval_worker_scene, [str(f) for f in files], chunksize=2), total=len(files),
                          desc=desc, disable=not progress):
             run.merge(part)
@@ -503,11 +509,11 @@ network's figures (:func:`evaluate_network`, whose keys go to the top level of t
 
 
 def _run_section(name: str, cfg: Config, split: str, out_dir=None, precision: str = "auto",
-                 workers: int | None = None) -> dict:
+                 workers: int | None = None, score: str = "heatmap_class") -> dict:
     """One section's results as they go into the JSON file."""
     if name == "autoencoder":
         return {"autoencoder": evaluate_autoencoder(cfg, split)}
-    return evaluate_network(cfg, split, out_dir=out_dir, precision=precision, workers=workers)
+    return evaluate_network(cfg, split, out_dir=out_dir, precision=precision, workers=workers, score=score)
 
 
 def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
@@ -525,6 +531,9 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="the network's arithmetic: auto (bf16 with native bf16, else fp32), fp32, bf16 or int8 "
                              "(default auto; see csnap_lib.quantize)")
+    parser.add_argument("--score", default="heatmap_class", choices=SCORE_MODES,
+                        help="how detections are ranked: heatmap_class (the peak times the class probability, "
+                             "default) or heatmap (the peak alone, the official code's)")
     args = parser.parse_args(argv)
     if args.json is not None and _json_problem(args.json):
         parser.error(f"argument --json: {_json_problem(args.json)}")
@@ -535,7 +544,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     _require_weights(cfg, ("ae",) if names == ["autoencoder"] else weights.KINDS)
     results = {}
     for name in names:
-        part = json_safe(_run_section(name, cfg, args.split, args.out, args.precision, args.workers))
+        part = json_safe(_run_section(name, cfg, args.split, args.out, args.precision, args.workers, args.score))
         results.update(part)
         print(json.dumps(part, indent=2), flush=True)
         if args.json:

@@ -9,7 +9,8 @@ location." The primitives here do exactly that on the stride-8 maps of ``models.
 * :func:`read_vectors` -- the 141-D vector (or any map's channels) at each peak cell;
 * :func:`split_params` -- code, rotation (projected onto SO(3) by :func:`svd_plus_torch`, or
   :func:`up_first_torch`), translation, scale;
-* :func:`peak_classes` -- the category from the semantic head at each peak.
+* :func:`peak_classes` -- the category from the semantic head at each peak; :func:`peak_background` its
+  background probability.
 
 :class:`Predictor` puts them together (with the course's facing bins of ``facing``). Matching detections to
 the ground truth is evaluation: ``evaluate.match_detections``.
@@ -41,6 +42,7 @@ from .quantize import choose_precision, int8_model
 
 TRANSLATION_MODES = ("peak", "regressed")
 ROTATION_MODES = ("up_first", "svd")
+SCORE_MODES = ("heatmap_class", "heatmap")  # a detection's confidence: the peak times its class probability, or the peak
 
 
 def _as_2d_tensor(x, name: str) -> torch.Tensor:
@@ -243,6 +245,19 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
     return (idx + start).numpy().astype(np.int64), score.numpy().astype(np.float32)
 
 
+def peak_background(semantic_logits, peaks) -> np.ndarray:
+    """The semantic head's background probability (K,) float32 at each peak of the logits ``(7, h, w)``.
+
+    A peak on a distractor (class 0 in the scenes, background for the semantic head) may be recognised by it
+    (``Predictor(max_background=...)``; notebook 09).
+    """
+    logits = _as_chw(semantic_logits, "semantic_logits")
+    if not peaks:
+        return np.zeros(0, np.float32)
+    rows, cols = _peak_index(peaks, logits.shape[1], logits.shape[2])
+    return torch.softmax(logits[:, rows, cols].T, dim=1)[:, 0].numpy().astype(np.float32)
+
+
 # ---- full prediction ---------------------------------------------------------------------------------
 # ``predict`` (paper Sec. III-D; notebook 08): one forward pass, peaks, and at each peak the class, score, rotation
 # (read up first, or SVD+), translation, scale and shape code; the code decoded to canonical points by the frozen
@@ -254,7 +269,9 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
 class Detection:
     """One detected object (a plain record; all arrays numpy, metres, camera frame) (notebook 08).
 
-    ``class_id``/``class_name`` (NOCS ids, from the semantic head), ``score`` (heatmap peak value),
+    ``class_id``/``class_name`` (NOCS ids, from the semantic head), ``score`` (the confidence the evaluation
+    ranks by: the heatmap peak value times ``class_score`` or the peak alone, as ``Predictor.score`` says),
+    ``class_score`` (the semantic head's probability of the class),
     ``pixel`` ``(u, v)`` of the peak cell centre in the input image, ``R`` (3, 3) rotation (read as
     ``Predictor.rotation`` says), ``t`` (3,) translation (m), ``s`` metric scale (bounding-box diagonal, m),
     ``code`` (128,) shape code, ``points_canon`` (P, 3) decoded canonical points, ``points_cam`` (P, 3) the same
@@ -434,6 +451,17 @@ class Predictor:
     docs/experiments.md, "Decoded clouds scaled to unit diagonal"). Each detection's
     ``extras["decoded_diagonal"]`` keeps the decoded cloud's diagonal, which the refinement's ICP uses.
 
+    ``score``: a detection's confidence, by which the NOCS mAP ranks the detections of a class. ``"heatmap"``
+    is the paper's, the heatmap peak value; ``"heatmap_class"`` (default) multiplies it by the semantic head's
+    probability of the class. Why: a peak on a distractor or with a doubtful class then ranks below the sure
+    ones, so the false peaks cost less precision (notebook 09; see docs/experiments.md, "The semantic head
+    against distractor peaks"). ``extras["heatmap_score"]`` keeps the peak value.
+
+    ``max_background`` (in (0, 1]; default 1, none dropped): a peak whose background probability from the
+    semantic head (:func:`peak_background`, kept in ``extras["background_prob"]``) is at least this is dropped.
+    Why: most false peaks sit on distractor objects, which the semantic head learns as background (notebook 09;
+    see docs/experiments.md, "The semantic head against distractor peaks").
+
     ``precision``: the network's arithmetic (``quantize.choose_precision``). ``"auto"`` (default) is bf16 on a
     CPU with native bf16 and fp32 elsewhere; ``"int8"`` runs ``quantize.int8_model``, about twice as fast on an
     AVX2 CPU, with the refined figures a few points lower (notebook 08; docs/experiments.md, "int8 inference").
@@ -442,7 +470,8 @@ class Predictor:
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
                  translation: str = "peak", facing: str = "combined", facing_min_confidence: float = 0.5,
-                 rotation: str = "up_first", unit_diagonal: bool = True, precision: str = "auto"):
+                 rotation: str = "up_first", unit_diagonal: bool = True, precision: str = "auto",
+                 max_background: float = 1.0, score: str = "heatmap_class"):
         if translation not in TRANSLATION_MODES:
             raise ValueError(f"translation must be one of {TRANSLATION_MODES}, got {translation!r}")
         if facing not in FACING_MODES:
@@ -451,6 +480,12 @@ class Predictor:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {rotation!r}")
         if not 0.0 <= float(facing_min_confidence) <= 1.0:
             raise ValueError(f"facing_min_confidence must be in [0, 1], got {facing_min_confidence}")
+        if score not in SCORE_MODES:
+            raise ValueError(f"score must be one of {SCORE_MODES}, got {score!r}")
+        self.score = score
+        if not 0.0 < float(max_background) <= 1.0:
+            raise ValueError(f"max_background must be in (0, 1], got {max_background}")
+        self.max_background = float(max_background)
         self.translation, self.facing, self.rotation = translation, facing, rotation
         self.facing_min_confidence = float(facing_min_confidence)
         self.unit_diagonal = bool(unit_diagonal)
@@ -528,6 +563,10 @@ class Predictor:
         ``"peak"`` translation.
         """
         peaks = extract_peaks(out["heatmap"][0, 0], threshold=self.threshold, max_peaks=self.cfg.net.max_peaks)
+        background = peak_background(out["semantic"][0], peaks)  # (K,)
+        if self.max_background < 1.0:  # 1: keep every peak (a probability never exceeds 1)
+            peaks = [p for p, b in zip(peaks, background, strict=True) if b < self.max_background]
+            background = background[background < self.max_background]
         if not peaks:
             return []
         vec = read_vectors(out["params"][0], peaks)  # (K, 141)
@@ -554,7 +593,9 @@ class Predictor:
         dets = []
         for k, (row, col, score) in enumerate(peaks):
             sk = float(max(s[k], 1e-4))
-            extras = {"cell": (int(row), int(col))}
+            extras = {"cell": (int(row), int(col)), "background_prob": float(background[k]),
+                      "heatmap_score": float(score)}
+            confidence = float(score) * (float(cls_p[k]) if self.score == "heatmap_class" else 1.0)
             if self.unit_diagonal:  # the refinement's ICP fits the cloud as decoded (refine.refine_detections)
                 extras["decoded_diagonal"] = float(decoded_diag[k])
             if face is not None and int(cls[k]) in geometry.FACING_CLASS_IDS:
@@ -564,7 +605,7 @@ class Predictor:
             pc = pts[k] @ (sk * R[k]).T + t[k]  # (P, 3) p_cam = R (s p) + t
             box = geometry.box_corners(size) @ (sk * R[k]).T + t[k]
             dets.append(Detection(
-                class_id=int(cls[k]), class_name=geometry.CLASS_NAMES[int(cls[k])], score=float(score),
+                class_id=int(cls[k]), class_name=geometry.CLASS_NAMES[int(cls[k])], score=confidence,
                 class_score=float(cls_p[k]),
                 pixel=np.array([(pix[k, 0] + 0.5) * scale_back[0] - 0.5, (pix[k, 1] + 0.5) * scale_back[1] - 0.5]),
                 R=R[k].astype(np.float64), t=t[k].astype(np.float64), s=sk, code=code[k].astype(np.float32),

@@ -210,6 +210,7 @@ def test_two_worker_processes_give_the_sequential_figures(tmp_path):
     one = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path / "one", workers=1)
     two = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path / "two", workers=2)
     assert (one["timing"]["workers"], two["timing"]["workers"]) == (1, 2)
+    assert one["timing"]["score"] == two["timing"]["score"] == "heatmap_class"
     assert one["timing"]["detections"] == two["timing"]["detections"]
     for name in ("direct", "refined"):
         assert [one[name][k] for k in metrics.SUMMARY_KEYS] == pytest.approx([two[name][k] for k in metrics.SUMMARY_KEYS],
@@ -217,3 +218,7 @@ def test_two_worker_processes_give_the_sequential_figures(tmp_path):
     assert one["reconstruction_refined"]["chamfer_mean"] == pytest.approx(two["reconstruction_refined"]["chamfer_mean"])
     with pytest.raises(ValueError, match="workers must be >= 1"):
         evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path, workers=0)
+    # the official code's ranking: the same detections, each ranked by its peak alone
+    peak = evaluate.evaluate_network(CFG, "test", progress=False, out_dir=tmp_path / "peak", workers=2,
+                                     refine_poses=False, score="heatmap")
+    assert peak["timing"]["score"] == "heatmap" and peak["timing"]["detections"] == one["timing"]["detections"]

@@ -57,6 +57,21 @@ def _rgbd(h=120, w=160):
     return (rng.uniform(0, 255, (h, w, 3))).astype(np.uint8), np.full((h, w), 1.0, np.float32)
 
 
+def test_the_score_modes_and_the_background_filter():
+    rgb, depth = _rgbd()
+    K = geometry.intrinsics(160, 120)
+    pred = _planted_predictor(peak_cell=(7, 9))
+    pred.score = "heatmap"  # the paper's: the peak value alone
+    assert np.isclose(inference.predict(rgb, depth, K, predictor=pred)[0].score, 0.9)
+    pred.max_background = 0.01  # the peak's background probability is about 0.0065: kept
+    assert len(inference.predict(rgb, depth, K, predictor=pred)) == 1
+    pred.max_background = 0.005  # dropped
+    assert inference.predict(rgb, depth, K, predictor=pred) == []
+    for bad in ({"score": "peak"}, {"max_background": 0.0}, {"max_background": 1.5}):
+        with pytest.raises(ValueError, match="score must be|max_background must be"):
+            inference.Predictor(pred.model, pred.autoencoder, CFG, **bad)
+
+
 def test_no_objects_gives_an_empty_list():
     rgb, depth = _rgbd()
     assert inference.predict(rgb, depth, geometry.intrinsics(160, 120), predictor=_planted_predictor()) == []
@@ -68,7 +83,10 @@ def test_a_planted_peak_becomes_a_documented_record():
     dets = inference.predict(rgb, depth, geometry.intrinsics(160, 120), predictor=pred)
     assert len(dets) == 1
     d = dets[0]
-    assert d.class_name == "can" and d.class_id == 4 and np.isclose(d.score, 0.9)
+    assert d.class_name == "can" and d.class_id == 4 and np.isclose(d.extras["heatmap_score"], 0.9)
+    # the confidence is the peak times the class probability; the semantic head's logits are 5 for a can, 0 else
+    assert np.isclose(d.class_score, np.exp(5) / (np.exp(5) + 6), atol=1e-3) and np.isclose(d.score, 0.9 * d.class_score)
+    assert np.isclose(d.extras["background_prob"], 1 / (np.exp(5) + 6), atol=1e-4)
     assert geometry.is_rotation(d.R) and np.allclose(d.R, np.eye(3), atol=1e-3)
     # bf16 autocast (on CPUs with native bf16) rounds the outputs to ~3 significant digits; the default
     # "peak" translation keeps the regressed depth on the ray through the peak (a lone cell: its centre)
