@@ -114,16 +114,20 @@ def run_ablation(cfg: Config, epochs: int = 2, rows=None, json_path=None, progre
     return result
 
 
+FIGURE_NAMES = {"iou25": "IOU25", "iou50": "IOU50", "5deg10cm": "5°10cm", "10deg10cm": "10°10cm", "5deg5cm": "5°5cm"}
+
+
 def ablation_table(result: dict) -> str:
-    """A markdown table of ``result`` (:func:`run_ablation`) with the paper's Table III row under each of ours."""
-    head = ["row", "input", "D-Aux", "CD (1e-2)", *FIGURES]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row, r in result["rows"].items():
+    """A markdown table of ``result`` (:func:`run_ablation`) in the paper's row order (:data:`ROWS`), the paper's
+    Table III row under each of ours; the Chamfer distance (CD) in units of 1e-2, as the paper gives it."""
+    head = ["run", "input", "D-Aux", "CD (1e-2)", *(FIGURE_NAMES[k] for k in FIGURES)]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|---|" + "---:|" * (len(head) - 3)]
+    for row in [r for r in ROWS if r in result["rows"]]:
+        r, p = result["rows"][row], PAPER_ROWS[row]
         cd = "-" if r["chamfer"] is None else f"{100 * r['chamfer']:.2f}"
         daux = "yes" if r["depth_loss"] else "no"
         lines.append(f"| ours | {r['input']} | {daux} | {cd} | " + " | ".join(f"{r['direct'][k]:.1f}" for k in FIGURES)
                      + " |")
-        p = PAPER_ROWS[row]
         lines.append(f"| paper | {r['input']} | {daux} | {p['cd']:.2f} | "
                      + " | ".join(f"{p[k]:.1f}" if k in p else "-" for k in FIGURES) + " |")
     return "\n".join(lines)

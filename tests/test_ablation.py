@@ -70,6 +70,7 @@ def test_run_ablation_writes_each_row_and_the_table(data_root, tmp_path):
         assert set(row["direct"]) == set(ablation.FIGURES)
     table = ablation.ablation_table(result).splitlines()
     assert len(table) == 2 + 2 * 2 and table[2].startswith("| ours | RGB |") and "| 63.7 |" in table[3]
+    assert table[4].startswith("| ours | RGB-D | yes |") and "| 83.5 | 80.2 | 31.6 | 70.9 | - |" in table[5]
     ours, paper = ablation.ranking(result, "iou50")
     assert sorted(ours) == ["rgb", "rgbd"] and paper == ["rgbd", "rgb"]
     with pytest.raises(ValueError, match="figure must be one of"):

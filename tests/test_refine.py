@@ -272,6 +272,21 @@ def test_refine_detections_two_boxes():
         assert rot < 1.0 and trans < 3.0, (rot, trans)
 
 
+def test_refine_detections_in_threads_equals_one_thread():
+    T_cw = camera()
+    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
+    depth = raycast(T_cw, truth)
+    P = box_surface(1024, np.random.default_rng(7))
+    rng = np.random.default_rng(9)
+    dets = [Det(*perturb(R, t, rng), S, P, class_id=c) for (R, t), c in zip(truth, (3, 1), strict=True)]
+    one = refine.refine_detections(dets, depth, K, threads=1)  # a camera (yaw search) and a bottle (ICP)
+    two = refine.refine_detections(dets, depth, K, threads=2)
+    for a, b in zip(one, two, strict=True):
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+    with pytest.raises(ValueError, match="threads must be at least 1"):
+        refine.refine_detections(dets, depth, K, threads=0)
+
+
 # -------------------------------------------------------------------------------------------- yaw search
 # a "camera": the box with a lens (a smaller box) on its +z face; the canonical origin is the body's centre
 LENS_HALF = S * np.array([0.12, 0.12, 0.08])

@@ -41,9 +41,11 @@ from __future__ import annotations
 import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
+import torch
 
 from .. import geometry
 from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k, _inside_box, estimate_normals
@@ -161,10 +163,26 @@ def _with_pose(det: Any, R: np.ndarray, t: np.ndarray, result: RefineResult, sha
     return out
 
 
+def _fit_one(job: tuple):
+    """One detection's pose fit: ``job = (fit, P, R, t, s, depth, K, exclude_mask, kwargs)`` -> its result."""
+    fit, P, R, t, s, d, K, mask, kwargs = job
+    return fit(P, R, t, s, d, K, exclude_mask=mask, **kwargs)
+
+
+def _thread_count(threads: int | None, n_jobs: int, kwargs: Mapping) -> int:
+    """How many threads fit the poses: ``threads`` (default: torch's thread count, 1 in an evaluation worker),
+    at most one per detection, and 1 when a ``history`` list is to be filled in order."""
+    threads = torch.get_num_threads() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"refine_detections: threads must be at least 1, got {threads}")
+    return 1 if "history" in kwargs else max(1, min(threads, n_jobs))
+
+
 def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], depth, K, *,
                       exclude_others: bool = True, return_results: bool = False,
                       yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
-                      shape_decoder=None, shape_kwargs: Mapping | None = None, **kwargs):
+                      shape_decoder=None, shape_kwargs: Mapping | None = None, threads: int | None = None,
+                      **kwargs):
     """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 10).
 
     Each detection is a dict or an object with ``R``, ``t``, ``s`` and ``points_canon``; a dict copy also
@@ -184,7 +202,9 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     scaled its decoded cloud to unit diagonal) has its pose fitted with the cloud as decoded, scaled back by
     that diagonal: the decoded faces sit about right and only the extreme corners are thin, so the cloud scaled
     to the corners has its faces about 3 % too far out (see docs/experiments.md, "ICP with the cloud as
-    decoded").
+    decoded"). The detections' poses are fitted in ``threads`` threads (default: torch's thread count, so both
+    cores of a laptop and one in each evaluation worker): each fit depends on its own detection only, so the
+    results are those of one thread.
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
     poses = [_pose_of(det) for det in detections]
@@ -192,14 +212,19 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     user_mask = kwargs.pop("exclude_mask", None)
     searched = {int(c) for c in yaw_search_classes}
     d_icp = d.astype(np.float32)  # the ICP's depth
-    results, masks = [], []
+    jobs, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = _exclusion_mask(i, inside, user_mask, d.shape)
         cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
         fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
-        res = fit(P, R, t, s, d_icp, Kc, exclude_mask=mask, **kwargs)
-        results.append(res)
+        jobs.append((fit, P, R, t, s, d_icp, Kc, mask, kwargs))
         masks.append(mask)
+    workers = _thread_count(threads, len(jobs), kwargs)
+    if workers > 1:  # numpy and the k-d trees release the GIL for their loops
+        with ThreadPoolExecutor(workers) as pool:
+            results = list(pool.map(_fit_one, jobs))
+    else:
+        results = [_fit_one(job) for job in jobs]
     shapes = [None] * len(detections)
     if shape_decoder is not None and len(detections):
         codes = np.stack([np.asarray(_get(det, "code"), dtype=np.float32).reshape(-1) for det in detections])

@@ -15,6 +15,7 @@ course's own.
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,7 @@ def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, 
 
 
 _NORMALS_CACHE: dict = {}  # the last few clouds' normals: a notebook refines one cloud several times
+_NORMALS_LOCK = threading.Lock()  # refine_detections fits the detections of an image in threads
 
 
 def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
@@ -89,8 +91,9 @@ def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
     1024-point cloud on 2 cores; :func:`refine_pose` and :func:`yaw_search` of one cloud need it again)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     key = (points.shape, int(k), hashlib.blake2b(points.tobytes(), digest_size=16).digest())
-    if key in _NORMALS_CACHE:
-        return _NORMALS_CACHE[key]
+    with _NORMALS_LOCK:
+        if key in _NORMALS_CACHE:
+            return _NORMALS_CACHE[key]
     k = min(k, len(points))
     _, idx = cKDTree(points).query(points, k=k)  # (P, k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)  # (P, k, 3)
@@ -99,9 +102,10 @@ def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
     normals = np.ascontiguousarray(vecs[:, :, 0])
     normals.setflags(write=False)
     result = (normals, float(np.median(np.sqrt(np.maximum(vals[:, 0], 0.0)))))
-    if len(_NORMALS_CACHE) >= 8:
-        _NORMALS_CACHE.pop(next(iter(_NORMALS_CACHE)))
-    _NORMALS_CACHE[key] = result
+    with _NORMALS_LOCK:
+        if len(_NORMALS_CACHE) >= 8:
+            _NORMALS_CACHE.pop(next(iter(_NORMALS_CACHE)))
+        _NORMALS_CACHE[key] = result
     return result
 
 
