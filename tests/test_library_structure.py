@@ -16,7 +16,7 @@ CHAIN = [  # docs/library.md, top to bottom: a module imports only modules of ea
     {"render"},
     {"depth_noise"},
     {"dataset"},
-    {"layout", "facing"},
+    {"layout", "facing", "rgbd_input"},
     {"targets"},
     {"losses"},
     {"models"},
