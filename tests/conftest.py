@@ -21,3 +21,16 @@ def tmp_data_root(tmp_path, monkeypatch):
     """Point csnap_lib.paths at an empty temporary data root for the duration of a test."""
     monkeypatch.setenv("CSNAP_DATA", str(tmp_path / "data"))
     return tmp_path / "data"
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """One temporary data root for a whole test module (its scenes and tiny auto-encoder are made once)."""
+    root = tmp_path_factory.mktemp("data")
+    old = os.environ.get("CSNAP_DATA")
+    os.environ["CSNAP_DATA"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("CSNAP_DATA", None)
+    else:
+        os.environ["CSNAP_DATA"] = old

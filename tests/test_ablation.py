@@ -1,7 +1,6 @@
 """The input and loss ablation (paper Table III): one-image backbones, neutral fingerprints, the row runner."""
 
 import json
-import os
 
 import pytest
 import torch
@@ -12,19 +11,6 @@ from csnap_lib.models.centersnap import CenterSnap
 
 SMALL = preset("tiny").replace(data={"n_train": 8, "n_val": 4, "n_test": 4},
                                net={"batch_size": 4, "warmup_steps": 2, "num_workers": 0})
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    """One temporary data root for the module (scenes and the tiny auto-encoder are made once)."""
-    root = tmp_path_factory.mktemp("data")
-    old = os.environ.get("CSNAP_DATA")
-    os.environ["CSNAP_DATA"] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop("CSNAP_DATA", None)
-    else:
-        os.environ["CSNAP_DATA"] = old
 
 
 @pytest.mark.parametrize("inputs, ignored", [("rgb", "depth"), ("depth", "rgb")])

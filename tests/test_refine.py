@@ -250,11 +250,15 @@ class Det:
     class_id: int = 1
 
 
-def test_refine_detections_two_boxes():
+def two_boxes():
+    """Two boxes side by side on the table: their true poses, the depth and a box cloud (P, 3)."""
     T_cw = camera()
     truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
-    depth = raycast(T_cw, truth)
-    P = box_surface(1024, np.random.default_rng(7))
+    return truth, raycast(T_cw, truth), box_surface(1024, np.random.default_rng(7))
+
+
+def test_refine_detections_two_boxes():
+    truth, depth, P = two_boxes()
     rng = np.random.default_rng(8)
     starts = [perturb(R, t, rng) for R, t in truth]
     raw = 1.02 * starts[0][0]  # a raw, slightly non-orthonormal network rotation is projected first
@@ -273,10 +277,7 @@ def test_refine_detections_two_boxes():
 
 
 def test_refine_detections_in_threads_equals_one_thread():
-    T_cw = camera()
-    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
-    depth = raycast(T_cw, truth)
-    P = box_surface(1024, np.random.default_rng(7))
+    truth, depth, P = two_boxes()
     rng = np.random.default_rng(9)
     dets = [Det(*perturb(R, t, rng), S, P, class_id=c) for (R, t), c in zip(truth, (3, 1), strict=True)]
     one = refine.refine_detections(dets, depth, K, threads=1)  # a camera (yaw search) and a bottle (ICP)

@@ -17,19 +17,6 @@ SMALL = preset("tiny").replace(data={"n_train": 8, "n_val": 4, "n_test": 4},
                                net={"batch_size": 4, "warmup_steps": 2, "num_workers": 0, "patience": 100})
 
 
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    """One temporary data root for the module (scenes and the tiny auto-encoder are made once)."""
-    root = tmp_path_factory.mktemp("data")
-    old = os.environ.get("CSNAP_DATA")
-    os.environ["CSNAP_DATA"] = str(root)
-    yield root
-    if old is None:
-        os.environ.pop("CSNAP_DATA", None)
-    else:
-        os.environ["CSNAP_DATA"] = old
-
-
 def test_training_lowers_every_loss_term(data_root, tmp_path):
     cfg = SMALL.replace(net={"epochs": 12, "lr": 1e-3})
     _, hist = train.train_network(cfg, checkpoint_path=tmp_path / "ck.pt", weights_path=tmp_path / "w.pt",
