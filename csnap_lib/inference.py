@@ -230,6 +230,15 @@ def split_params(vec, rotation: str = "svd") -> tuple:
     return tuple(x.detach().cpu().numpy() for x in out) if is_numpy else out
 
 
+def _peak_probabilities(semantic_logits, peaks) -> torch.Tensor:
+    """The semantic head's class probabilities (K, 7) at each peak of the logits ``(7, h, w)``."""
+    logits = _as_chw(semantic_logits, "semantic_logits")
+    if not peaks:
+        return torch.zeros(0, logits.shape[0])
+    rows, cols = _peak_index(peaks, logits.shape[1], logits.shape[2])
+    return torch.softmax(logits[:, rows, cols].T, dim=1)  # (K, 7)
+
+
 def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Class id and probability at each peak from the semantic logits ``(7, h, w)`` (notebook 06).
 
@@ -237,11 +246,9 @@ def peak_classes(semantic_logits, peaks, exclude_background: bool = True) -> tup
     likely class -- among the 6 categories when ``exclude_background`` (a detected centre is an object; its
     background probability is then simply not considered).
     """
-    logits = _as_chw(semantic_logits, "semantic_logits")
+    prob = _peak_probabilities(semantic_logits, peaks)
     if not peaks:
         return np.zeros(0, np.int64), np.zeros(0, np.float32)
-    rows, cols = _peak_index(peaks, logits.shape[1], logits.shape[2])
-    prob = torch.softmax(logits[:, rows, cols].T, dim=1)  # (K, 7)
     start = 1 if exclude_background else 0
     score, idx = prob[:, start:].max(dim=1)
     return (idx + start).numpy().astype(np.int64), score.numpy().astype(np.float32)
@@ -253,11 +260,7 @@ def peak_background(semantic_logits, peaks) -> np.ndarray:
     A peak on a distractor (class 0 in the scenes, background for the semantic head) may be recognised by it
     (``Predictor(max_background=...)``; notebook 09).
     """
-    logits = _as_chw(semantic_logits, "semantic_logits")
-    if not peaks:
-        return np.zeros(0, np.float32)
-    rows, cols = _peak_index(peaks, logits.shape[1], logits.shape[2])
-    return torch.softmax(logits[:, rows, cols].T, dim=1)[:, 0].numpy().astype(np.float32)
+    return _peak_probabilities(semantic_logits, peaks)[:, 0].numpy().astype(np.float32)
 
 
 # ---- full prediction ---------------------------------------------------------------------------------
