@@ -183,11 +183,19 @@ def _shape_batch(fn, dev, dt, obs, idx, Rs, ts, ss, d, Kc, trunc, free_space_wei
                        free_space_tol)
 
 
-def _nearest(q: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+def _nearest(q: torch.Tensor, X: torch.Tensor, count: torch.Tensor, bound: float) -> torch.Tensor:
     """For every point of ``q`` (J, n, 3) the index (J, n) of its nearest point of ``X`` (J, P, 3), object by
-    object (a k-d tree over each object's P points: far less work than the (n, P) distance matrix)."""
+    object (a k-d tree over each object's P points: far less work than the (n, P) distance matrix). Only the
+    first ``count[j]`` points of object ``j`` are real (the rest is padding: index 0), and only a neighbour
+    within ``bound`` is searched for: a point with none gets index 0, which is at least as far, so a cost
+    truncated at ``bound`` or below is the same as with the true nearest point."""
     q_np, X_np = q.numpy(), X.detach().numpy()
-    return torch.from_numpy(np.stack([cKDTree(X_np[j]).query(q_np[j])[1] for j in range(len(X_np))]))
+    out = np.zeros(q_np.shape[:2], dtype=np.int64)
+    for j in range(len(X_np)):
+        m = int(count[j])
+        idx = cKDTree(X_np[j]).query(q_np[j, :m], distance_upper_bound=bound)[1]
+        out[j, :m] = np.where(idx < len(X_np[j]), idx, 0)  # none within the bound: the query answers P
+    return torch.from_numpy(out)
 
 
 def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor) -> torch.Tensor:
@@ -196,7 +204,8 @@ def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor) -> torch.
     :func:`fit_shape`)."""
     X = points * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
     with torch.no_grad():  # the nearest decoded point of each observed one; the gradient flows through it alone
-        nearest = _nearest(b.q, X)  # (J, n)
+        # a little beyond trunc: every point nearer than trunc is found whatever the rounding
+        nearest = _nearest(b.q, X, b.count, b.trunc * (1 + 1e-3))  # (J, n)
     near = (b.q - torch.gather(X, 1, nearest[..., None].expand(-1, -1, 3))).norm(dim=2)  # (J, n)
     cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
     if b.free_space_weight > 0:
@@ -212,6 +221,27 @@ def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor) -> torch.
     return cost
 
 
+class _Adam:
+    """Adam (``torch.optim.Adam``'s defaults: betas 0.9 and 0.999, eps 1e-8) on a few tensors, in the same
+    arithmetic as torch's single-tensor path, without the optimiser's per-call bookkeeping (most of a step's
+    time when the tensors are this small)."""
+
+    def __init__(self, params: list, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, (self.b1, self.b2), self.eps = params, float(lr), betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.k = 0
+
+    @torch.no_grad()
+    def step(self, grads: list) -> None:
+        self.k += 1
+        bc1, bc2 = 1 - self.b1 ** self.k, 1 - self.b2 ** self.k
+        for p, g, m, v in zip(self.params, grads, self.m, self.v, strict=True):
+            m.lerp_(g, 1 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
+            p.addcdiv_(m, (v.sqrt() / bc2 ** 0.5).add_(self.eps), value=-(self.lr / bc1))
+
+
 def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations: int, lr: float, reg: float,
               fit_scale: bool, lim: float):
     """``iterations`` Adam steps on the codes (from ``zt0`` (J, L)) and, with ``fit_scale``, the log-scales
@@ -219,7 +249,8 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
     decoded points (J, P, 3) numpy)``. One decoder call per step (the cost before is the first step's)."""
     z = zt0.clone().requires_grad_(True)
     rho = torch.zeros(len(zt0), requires_grad=bool(fit_scale))
-    opt = torch.optim.Adam([z, rho] if fit_scale else [z], lr=float(lr))
+    fitted = [z, rho] if fit_scale else [z]
+    opt = _Adam(fitted, lr=lr)
     before = None
     with torch.enable_grad():
         for _ in range(int(iterations)):
@@ -228,11 +259,7 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
                 before = data.detach()
             # the sum: each object's gradient is its own cost's (Adam scales each element by itself)
             loss = (data + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
-            grads = torch.autograd.grad(loss, [z, rho] if fit_scale else [z])  # the decoder's own grads untouched
-            z.grad = grads[0]
-            if fit_scale:
-                rho.grad = grads[1]
-            opt.step()
+            opt.step(torch.autograd.grad(loss, fitted))  # the decoder's own grads untouched
             if fit_scale:
                 with torch.no_grad():
                     rho.clamp_(-lim, lim)
