@@ -10,6 +10,10 @@ the camera replaced: its azimuth comes from its own seeded draw and it looks at 
 centre. A draw in which the moved camera sees no category object is left out (``scenes`` counts the ones kept).
 The published 3D IoU favours objects far from the camera (notebook 09, section 1), so the sweep reports the
 exact IoU50 beside it, and 5deg10cm and 10deg5cm to tell rotation errors from translation errors.
+
+:func:`facing_by_footprint` asks a related question on the split's own scenes: do the objects that cover more
+pixels get a better rotation? The course renders at 320x240 with the NOCS camera's field of view, so an
+object covers a quarter of the pixels it would in the paper's 640x480 images.
 """
 
 from __future__ import annotations
@@ -19,9 +23,10 @@ import dataclasses
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import dataset, scenes
+from . import dataset, geometry, scenes
 from .config import Config
-from .evaluate import nocs_result, nocs_summary
+from .evaluate import match_detections, nocs_result, nocs_summary
+from .metrics.iou_pose import compute_rt_errors
 from .targets import min_pixels_at
 
 # the distances are swept at SWEEP_ELEVATION_DEG, the elevations at SWEEP_DISTANCE_M
@@ -110,3 +115,54 @@ def plot_sweep(rows: list[dict], axes=None):
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+FACING_CLASSES = (3, 5, 6)  # camera, laptop, mug: the classes whose rotation has a facing to get right
+
+
+def footprint_px(scene: dict, i: int) -> float:
+    """How many pixels object ``i`` of a scene spans: its metric diagonal seen at its depth, ``fx * scale / z``
+    (the scene's ``K``, ``scales`` in metres and ``T_cam_obj``)."""
+    return float(scene["K"][0, 0] * scene["scales"][i] / scene["T_cam_obj"][i][2, 3])
+
+
+def facing_by_footprint(predictor, scene_list, classes=FACING_CLASSES, groups: int = 3) -> list[dict]:
+    """The rotation error of ``predictor``'s matched detections against the objects' pixel footprint
+    (notebook 09).
+
+    Why: if small images of an object hid which way it faces, the objects that cover more pixels would face
+    right more often. ``predictor`` is a callable ``(rgb, depth, K) -> detections`` (no refinement);
+    ``scene_list`` an iterable of scene dicts (``dataset.load_scene``). Detections are matched to objects by
+    :func:`evaluate.match_detections`; the rotation error is the NOCS one (``compute_rt_errors``: a mug whose
+    handle is hidden only needs its up axis). Per class of ``classes``, the matched objects are split into
+    ``groups`` equal groups by :func:`footprint_px`. Returns one dict per class and group: ``class``,
+    ``px_low``, ``px_high`` (the group's footprint range, pixels), ``objects``, ``within_10deg`` (% of them
+    with a rotation error under 10 degrees) and ``median_deg``.
+    """
+    if int(groups) < 1:
+        raise ValueError(f"groups must be >= 1, got {groups}")
+    classes = tuple(int(c) for c in classes)
+    found = {c: [] for c in classes}  # class -> [(footprint px, rotation error deg)]
+    for scene in scene_list:
+        dets = predictor(scene["rgb"], scene["depth"], scene["K"])
+        for k, i, _ in match_detections(dets, scene):
+            c = int(scene["class_ids"][i])
+            if c not in found:
+                continue
+            d = dets[k]
+            pred = geometry.make_pose(d.R * d.s, d.t)
+            truth = geometry.make_pose(scene["T_cam_obj"][i][:3, :3] * scene["scales"][i], scene["T_cam_obj"][i][:3, 3])
+            deg, _ = compute_rt_errors(pred, truth, c, int(scene["handle_visible"][i]))
+            found[c].append((footprint_px(scene, i), float(deg)))
+    rows = []
+    for c in classes:
+        if not found[c]:
+            continue
+        px, deg = np.array(found[c]).T
+        order = np.argsort(px, kind="stable")
+        for part in np.array_split(order, min(int(groups), len(order))):
+            rows.append({"class": geometry.CLASS_NAMES[c], "px_low": float(px[part].min()),
+                         "px_high": float(px[part].max()), "objects": int(len(part)),
+                         "within_10deg": float(100.0 * np.mean(deg[part] < 10.0)),
+                         "median_deg": float(np.median(deg[part]))})
+    return rows

@@ -1,10 +1,12 @@
 """``camera_sweep``: scenes seen from a moved camera, and the NOCS figures per camera setting."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from test_evaluate import gt_detections
 
-from csnap_lib import camera_sweep, render, scenes
+from csnap_lib import camera_sweep, dataset, geometry, paths, render, scenes
 from csnap_lib.config import preset
 
 CFG = preset("tiny")
@@ -56,3 +58,32 @@ def _scene_of(depth):
                 s = camera_sweep.moved_scene(CFG, "test", i, dist, elev, renderer)
                 _RENDERED[s["depth"].tobytes()] = s
     return _RENDERED[np.asarray(depth, dtype=np.float32).tobytes()]
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return [dataset.load_scene(f) for f in sorted(paths.sample_dir().glob("course_test_*.npz"))]
+
+
+def _perfect(samples, turn: float = 0.0):
+    """A predictor that returns the ground truth of the sample it is shown, turned by ``turn`` about the up axis."""
+    def predict(rgb, depth, K):
+        dets = gt_detections(next(s for s in samples if np.array_equal(s["depth"], depth)))
+        return [dataclasses.replace(d, R=d.R @ geometry.rot_y(turn)) for d in dets]
+    return predict
+
+
+def test_facing_by_footprint_groups_objects_by_their_pixel_size(samples):
+    perfect = camera_sweep.facing_by_footprint(_perfect(samples), samples, classes=range(1, 7), groups=2)
+    assert perfect and all(r["within_10deg"] == 100.0 and r["median_deg"] < 1e-3 for r in perfect)
+    for name in {r["class"] for r in perfect}:
+        rows = [r for r in perfect if r["class"] == name]
+        assert all(a["px_high"] <= b["px_low"] for a, b in zip(rows, rows[1:]))  # small ones first
+        assert all(0 < r["px_low"] <= r["px_high"] for r in rows)
+    assert sum(r["objects"] for r in perfect) == sum(int(np.sum(s["class_ids"] > 0)) for s in samples)
+
+    wrong = camera_sweep.facing_by_footprint(_perfect(samples, np.pi), samples, groups=1)  # turned half round
+    assert {r["class"] for r in wrong} <= {"camera", "laptop", "mug"} and any(r["class"] != "mug" for r in wrong)
+    assert all(r["median_deg"] > 170.0 for r in wrong if r["class"] != "mug")
+    with pytest.raises(ValueError, match="groups"):
+        camera_sweep.facing_by_footprint(_perfect(samples), samples, groups=0)
