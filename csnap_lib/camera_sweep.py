@@ -1,6 +1,7 @@
 """Beyond the training cameras: accuracy as the camera moves away from the generator's range (notebook ``09``).
 
-The course's scenes are seen from ``scenes.CAMERA_DISTANCE_M`` and ``scenes.CAMERA_ELEVATION_DEG``. A user's
+The course's scenes are seen from a band of cameras (``config.DataConfig.camera_distance_m`` and
+``camera_elevation_deg``; by default ``scenes.CAMERA_DISTANCE_M`` and ``scenes.CAMERA_ELEVATION_DEG``). A user's
 camera may stand closer, farther, lower or higher. :func:`camera_sweep` renders test scenes (novel shapes)
 with the camera moved to one distance and elevation at a time, runs a predictor on them, and scores each
 setting with the NOCS metrics, so a plot shows where accuracy falls.
@@ -64,9 +65,9 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
     network still works. ``predictor`` is any callable ``(rgb, depth, K) -> detections`` (an
     ``inference.Predictor`` brings its own precision). ``settings`` are ``(which, distance_m, elevation_deg)``
     tuples (default :func:`sweep_settings`); each is scored on the first ``n_scenes`` scene draws of ``split``.
-    Returns one dict per setting: ``which``, ``distance_m``, ``elevation_deg``, ``in_training_range`` (bool),
-    ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact 3D IoU; None where
-    no scene was kept).
+    Returns one dict per setting: ``which``, ``distance_m``, ``elevation_deg``, ``in_training_range`` (inside
+    ``cfg``'s camera band), ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact
+    3D IoU; None where no scene was kept).
     """
     if int(n_scenes) < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
@@ -75,6 +76,7 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
     renderer = render.get_renderer(cfg.render.width, cfg.render.height)
     mv = min_pixels_at(cfg.net.min_visible_pixels, cfg.render.height, cfg.render.width)
     rows = []
+    (d0, d1), (e0, e1) = cfg.data.camera_distance_m, cfg.data.camera_elevation_deg  # the training band
     settings = sweep_settings() if settings is None else list(settings)
     for which, dist, elev in tqdm(settings, desc="camera sweep", disable=not progress):
         results, objects = [], 0
@@ -88,23 +90,24 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
         if results:
             summary["iou50_exact"] = nocs_summary(results, "exact")[0]["iou50"]
         rows.append({"which": which, "distance_m": dist, "elevation_deg": elev,
-                     "in_training_range": bool(scenes.CAMERA_DISTANCE_M[0] <= dist <= scenes.CAMERA_DISTANCE_M[1]
-                                               and scenes.CAMERA_ELEVATION_DEG[0] <= elev
-                                               <= scenes.CAMERA_ELEVATION_DEG[1]),
+                     "in_training_range": bool(d0 <= dist <= d1 and e0 <= elev <= e1),
                      "scenes": len(results), "objects": objects, **{k: summary.get(k) for k in FIGURES}})
     return rows
 
 
-def plot_sweep(rows: list[dict], axes=None):
+def plot_sweep(rows: list[dict], axes=None, cfg: Config | None = None):
     """Two panels of :func:`camera_sweep`'s ``rows``: the :data:`PLOTTED` figures against the distance and
-    against the elevation, the training range shaded. Returns the matplotlib figure."""
+    against the elevation, the training range shaded (``cfg``'s camera band; default the generator's).
+    Returns the matplotlib figure."""
     import matplotlib.pyplot as plt  # pyplot only where a figure is drawn (the backend is the caller's)
 
     if axes is None:
         fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
     fig = axes[0].figure
-    for ax, which, key, band, unit in ((axes[0], "distance", "distance_m", scenes.CAMERA_DISTANCE_M, "m"),
-                                       (axes[1], "elevation", "elevation_deg", scenes.CAMERA_ELEVATION_DEG, "deg")):
+    bands = ((cfg.data.camera_distance_m, cfg.data.camera_elevation_deg) if cfg is not None
+             else (scenes.CAMERA_DISTANCE_M, scenes.CAMERA_ELEVATION_DEG))
+    for ax, which, key, band, unit in ((axes[0], "distance", "distance_m", bands[0], "m"),
+                                       (axes[1], "elevation", "elevation_deg", bands[1], "deg")):
         part = [r for r in rows if r["which"] == which]
         ax.axvspan(*band, color="0.9", label="training cameras")
         for name in PLOTTED:

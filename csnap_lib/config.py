@@ -37,7 +37,8 @@ At another image size they scale with the image area (``targets.min_pixels_at``)
 """
 
 
-FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd"}}
+FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd"},
+                       "data": {"camera_distance_m": [0.55, 1.3], "camera_elevation_deg": [25.0, 65.0]}}
 """Fields added after weights were shipped, with the value that means "as before".
 
 :meth:`Config.fingerprint` leaves a field out while it holds this value, so adding it kept every key.
@@ -93,12 +94,28 @@ class DataConfig:
     seed_train: int = 0
     seed_val: int = 1
     seed_test: int = 2
+    # the band the generator draws its cameras from (scenes.sample_camera; the camera sweep of notebook 09)
+    camera_distance_m: tuple = (0.55, 1.3)  # from the point the camera looks at
+    camera_elevation_deg: tuple = (25.0, 65.0)  # above the table plane
 
     def __post_init__(self):
         # scenes.sample_scene draws between min_objects and max_objects objects, at least one
         if not 1 <= self.min_objects <= self.max_objects:
             raise ValueError(f"DataConfig needs 1 <= min_objects <= max_objects (scenes.sample_scene), got "
                              f"min_objects={self.min_objects!r}, max_objects={self.max_objects!r}")
+        (d0, d1), (e0, e1) = self.camera_distance_m, self.camera_elevation_deg
+        if not (0 < d0 <= d1 and 0 < e0 <= e1 < 90):
+            raise ValueError("DataConfig needs 0 < low <= high for camera_distance_m (m) and 0 < low <= high < 90 "
+                             f"for camera_elevation_deg (degrees), got {self.camera_distance_m!r} and "
+                             f"{self.camera_elevation_deg!r}")
+
+    @property
+    def default_cameras(self) -> bool:
+        """Whether the camera band is the generator's default (``scenes.CAMERA_DISTANCE_M`` and
+        ``CAMERA_ELEVATION_DEG``), the band every shipped network was trained on."""
+        neutral = FINGERPRINT_NEUTRAL["data"]
+        return ([float(x) for x in self.camera_distance_m] == neutral["camera_distance_m"]
+                and [float(x) for x in self.camera_elevation_deg] == neutral["camera_elevation_deg"])
 
 
 @dataclass(frozen=True)
@@ -215,13 +232,20 @@ class Config:
         """
         return getattr(self.shapes, f"n_{check_split(split)}")
 
+    @property
+    def data_folder(self) -> str:
+        """The folder name of this configuration's scenes under the data root: the preset's name, with the
+        data section's fingerprint appended when the cameras are not the generator's default band (notebook 09:
+        scenes from other cameras must not mix with the preset's)."""
+        return self.name if self.data.default_cameras else f"{self.name}_cameras_{self.fingerprint('data')}"
+
     def to_dict(self) -> dict:
         """A JSON-serialisable dictionary of every field."""
         return dataclasses.asdict(self)
 
     def fingerprint(self, *sections: str) -> str:
         """A short hash of the named sections (all when none given), used to key cached weights."""
-        d = self.to_dict()
+        d = json.loads(json.dumps(self.to_dict()))  # tuples become lists, as in a stored configuration
         for section, fields in FINGERPRINT_NEUTRAL.items():
             for name, neutral in fields.items():
                 if d[section][name] == neutral:

@@ -149,10 +149,12 @@ def render_spec(spec: "scenes.SceneSpec", renderer, rng: np.random.Generator) ->
 
 def sample_spec(cfg: Config, split: str, rng: np.random.Generator) -> "scenes.SceneSpec":
     """One scene draw of ``split`` from ``rng``: ``scenes.sample_scene`` with the split's instances and ``cfg``'s
-    image size and object counts (notebook 03; the camera sweep of notebook 09 moves its camera)."""
+    image size, object counts and camera band (notebook 03; the camera sweep of notebook 09 moves its camera)."""
     cats, distractors = instance_seeds(cfg, split)
     return scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
-                               cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor)
+                               cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor,
+                               camera_distance_m=cfg.data.camera_distance_m,
+                               camera_elevation_deg=cfg.data.camera_elevation_deg)
 
 
 def make_scene(cfg: Config, split: str, index: int, seed: int, renderer) -> dict:
@@ -368,11 +370,17 @@ def split_parameters(cfg: Config, split: str, seed: int) -> dict:
     """The settings a split's scenes are generated with, besides their number (in its manifest; notebook 03).
 
     Format and generator versions, split, seed, image size, instance pools, objects per scene, the chance of a
-    distractor and the metric size ranges. :func:`generate` compares them with the manifest of a folder it
-    resumes, so that scenes generated with other settings are regenerated, not mixed in. A change of the
-    scene or render code itself is seen only where it comes with a new ``shapes.GENERATOR_VERSION``.
+    distractor and the metric size ranges, and the camera band where it is not the default one (so the
+    manifests of splits generated before the band was configurable still match). :func:`generate` compares
+    them with the manifest of a folder it resumes, so that scenes generated with other settings are
+    regenerated, not mixed in. A change of the scene or render code itself is seen only where it comes with a
+    new ``shapes.GENERATOR_VERSION``.
     """
     cats, distractors = instance_seeds(cfg, split)
+    band = {"camera_distance_m": list(cfg.data.camera_distance_m),
+            "camera_elevation_deg": list(cfg.data.camera_elevation_deg)}
+    if cfg.data.default_cameras:
+        band = {}
     return json.loads(json.dumps({
         "format_version": FORMAT_VERSION,
         "generator_version": shapes.GENERATOR_VERSION,
@@ -386,6 +394,7 @@ def split_parameters(cfg: Config, split: str, seed: int) -> dict:
         "max_objects": int(cfg.data.max_objects),
         "p_distractor": float(cfg.data.p_distractor),
         "metric_extent_range": {str(c): r for c, r in scenes.METRIC_EXTENT_RANGE.items()},
+        **band,
     }))
 
 
@@ -443,7 +452,7 @@ def ensure_split(cfg: Config, split: str, workers: int | None = None, progress: 
 
     Its ``cfg.scene_count(split)`` scenes from ``cfg.scene_seed(split)`` (used from notebook 05 on).
     """
-    out = paths.split_dir(cfg.name, split)
+    out = paths.split_dir(cfg, split)
     n = cfg.scene_count(split)
     if workers is None:
         workers = 1 if n < 64 else min(2, os.cpu_count() or 1)

@@ -37,9 +37,13 @@ def sample_dir() -> Path:
     return REPO_ROOT / "data_small" / "sample"
 
 
-def split_dir(preset_name: str, split: str) -> Path:
-    """Folder of a generated split, e.g. ``data_small/course/train`` (``split`` checked by ``config.check_split``)."""
-    return data_root() / preset_name / check_split(split)
+def split_dir(preset, split: str) -> Path:
+    """Folder of a generated split, e.g. ``data_small/course/train`` (``split`` checked by ``config.check_split``).
+
+    ``preset`` is a preset's name or a ``Config``, whose ``data_folder`` keeps scenes drawn from another
+    camera band apart from the preset's."""
+    folder = preset if isinstance(preset, str) else preset.data_folder
+    return data_root() / folder / check_split(split)
 
 
 def weights_dir() -> Path:

@@ -169,7 +169,7 @@ def calibration_scenes(cfg: Config, n: int = CALIBRATION_SCENES, progress: bool 
     """The first ``n`` training scenes of ``cfg`` as ``dataset.load_scene`` dicts: from its train split when
     generated, else rendered first into ``<data root>/cache/calibration/<preset>`` (the same scenes: scene ``i``
     depends on the seed and ``i`` alone)."""
-    train = split_dir(cfg.name, "train")
+    train = split_dir(cfg, "train")
     files = sorted(train.glob("scene_*.npz"))[:n] if train.is_dir() else []
     if len(files) < n:
         out = cache_dir() / "calibration" / cfg.name

@@ -73,20 +73,22 @@ def random_color(rng: np.random.Generator, sat=(0.25, 0.9), val=(0.35, 0.95)) ->
     return colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(*sat), rng.uniform(*val))
 
 
-CAMERA_DISTANCE_M = (0.55, 1.3)  # from the look-at point
-CAMERA_ELEVATION_DEG = (25.0, 65.0)  # above the table plane
+CAMERA_DISTANCE_M = (0.55, 1.3)  # from the look-at point (config.DataConfig.camera_distance_m's default)
+CAMERA_ELEVATION_DEG = (25.0, 65.0)  # above the table plane (config.DataConfig.camera_elevation_deg's default)
 
 
-def sample_camera(rng: np.random.Generator) -> np.ndarray:
+def sample_camera(rng: np.random.Generator, distance_m=CAMERA_DISTANCE_M,
+                  elevation_deg=CAMERA_ELEVATION_DEG) -> np.ndarray:
     """A random camera looking at the table: ``T_cam_world`` (4, 4) (notebook 03 writes it by hand).
 
-    Distance uniform in :data:`CAMERA_DISTANCE_M` (m) from a look-at point jittered around the table centre
-    (a few cm), elevation uniform in :data:`CAMERA_ELEVATION_DEG`, azimuth uniform; the image's up is the
-    world's +y (``geometry.look_at``). Draws from ``rng`` in a fixed order: distance, elevation, azimuth, then
-    the three numbers of the jitter (notebook 03's checker replays them).
+    Distance uniform in ``distance_m`` (m, default :data:`CAMERA_DISTANCE_M`) from a look-at point jittered
+    around the table centre (a few cm), elevation uniform in ``elevation_deg`` (degrees, default
+    :data:`CAMERA_ELEVATION_DEG`), azimuth uniform; the image's up is the world's +y (``geometry.look_at``).
+    Draws from ``rng`` in a fixed order: distance, elevation, azimuth, then the three numbers of the jitter
+    (notebook 03's checker replays them), so another band moves the cameras and leaves everything else drawn.
     """
-    dist = rng.uniform(*CAMERA_DISTANCE_M)
-    elev = rng.uniform(*CAMERA_ELEVATION_DEG)
+    dist = rng.uniform(*distance_m)
+    elev = rng.uniform(*elevation_deg)
     azim = rng.uniform(0, 2 * np.pi)
     target = np.array([rng.normal(0, 0.04), rng.uniform(0.0, 0.06), rng.normal(0, 0.04)])
     return camera_at(dist, elev, azim, target)
@@ -105,12 +107,14 @@ def camera_at(distance_m: float, elevation_deg: float, azimuth_rad: float, targe
 
 def sample_scene(rng: np.random.Generator, width: int, height: int, category_seeds: dict,
                  distractor_seeds, min_objects: int = 2, max_objects: int = 6,
-                 p_distractor: float = 0.5, max_tries: int = 200) -> SceneSpec:
+                 p_distractor: float = 0.5, max_tries: int = 200, camera_distance_m=CAMERA_DISTANCE_M,
+                 camera_elevation_deg=CAMERA_ELEVATION_DEG) -> SceneSpec:
     """Draw a random tabletop scene (notebook 03).
 
     ``category_seeds`` maps each class id 1..6 to the instance seeds this split may use (train scenes use
     training instances, test scenes only novel ones); ``distractor_seeds`` likewise for class 0.
     Objects do not interpenetrate: their footprints (circles around the rotated canonical box) are kept apart.
+    The camera comes from :func:`sample_camera` with the band ``camera_distance_m`` and ``camera_elevation_deg``.
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"sample_scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -142,7 +146,7 @@ def sample_scene(rng: np.random.Generator, width: int, height: int, category_see
         T = geometry.make_pose(geometry.rot_y(yaw), [x, 0.5 * scale * shape.size[1], z])
         placed.append(SceneObject(cid, seed, scale, T, random_color(rng)))
 
-    T_cam_world = sample_camera(rng)
+    T_cam_world = sample_camera(rng, camera_distance_m, camera_elevation_deg)
 
     lights = []
     for _ in range(int(rng.integers(1, 3))):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_evaluate import gt_detections
 
-from csnap_lib import camera_sweep, dataset, geometry, paths, render, scenes
+from csnap_lib import camera_sweep, dataset, geometry, paths, render, scenes, weights
 from csnap_lib.config import preset
 
 CFG = preset("tiny")
@@ -87,3 +87,41 @@ def test_facing_by_footprint_groups_objects_by_their_pixel_size(samples):
     assert all(r["median_deg"] > 170.0 for r in wrong if r["class"] != "mug")
     with pytest.raises(ValueError, match="groups"):
         camera_sweep.facing_by_footprint(_perfect(samples), samples, groups=0)
+
+
+WIDE = {"camera_distance_m": (0.4, 1.8), "camera_elevation_deg": (15.0, 80.0)}
+
+
+def test_a_camera_band_moves_the_cameras_and_keeps_its_own_folder():
+    course = preset("course")
+    wide = course.replace(data=WIDE)
+    assert course.data.default_cameras and not wide.data.default_cameras
+    shipped = {e["fingerprint"] for e in weights.read_manifest()["files"] if e["kind"] == "net"}
+    assert weights.fingerprint(course, "net") in shipped  # the new fields leave the shipped keys alone
+    assert weights.fingerprint(wide, "net") not in shipped
+    assert paths.split_dir(course, "train") == paths.split_dir("course", "train")
+    assert paths.split_dir(wide, "train").parent.name.startswith("course_cameras_")
+    assert "camera_distance_m" not in dataset.split_parameters(course, "train", 0)  # old manifests still match
+    assert dataset.split_parameters(wide, "train", 0)["camera_elevation_deg"] == [15.0, 80.0]
+    # the same draws, only the camera moved: the objects stay, the distances follow the band
+    spec = dataset.sample_spec(CFG, "test", np.random.default_rng([5, 0]))
+    moved = dataset.sample_spec(CFG.replace(data=WIDE), "test", np.random.default_rng([5, 0]))
+    assert [o.shape_id for o in spec.objects] == [o.shape_id for o in moved.objects]
+    for k in range(40):
+        T = scenes.sample_camera(np.random.default_rng([9, k]), (1.6, 1.8), (70.0, 80.0))
+        eye = -T[:3, :3].T @ T[:3, 3]
+        assert 1.6 - 0.1 <= np.linalg.norm(eye - [0, 0.03, 0]) <= 1.8 + 0.1 and eye[1] > 1.4
+    for bad in ({"camera_distance_m": (1.0, 0.5)}, {"camera_elevation_deg": (20.0, 95.0)}):
+        with pytest.raises(ValueError, match="camera_"):
+            course.replace(data=bad)
+
+
+def test_the_sweep_reads_the_training_band_from_the_config():
+    settings = [("distance", 1.6, 45.0)]
+    rows = camera_sweep.camera_sweep(lambda *a: [], CFG.replace(data=WIDE), n_scenes=1, settings=settings,
+                                     progress=False)
+    assert rows[0]["in_training_range"]
+    assert not camera_sweep.camera_sweep(lambda *a: [], CFG, n_scenes=1, settings=settings,
+                                         progress=False)[0]["in_training_range"]
+    fig = camera_sweep.plot_sweep(rows, cfg=CFG.replace(data=WIDE))
+    assert len(fig.axes) == 2

@@ -47,6 +47,10 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--epochs", type=positive_int, help="network epochs (default: the preset's)")
     parser.add_argument("--max-steps", type=positive_int, help="cap the network's optimiser steps per epoch (short runs)")
+    parser.add_argument("--camera-distance", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="draw the training cameras this far (m) from the table centre (default: the preset's)")
+    parser.add_argument("--camera-elevation", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="draw the training cameras this high above the table (degrees; default: the preset's)")
     parser.add_argument("--sync-report", type=Path,
                         help="write each rank's parameter checksum to DIR/rank<R>.txt (checks data-parallel sync)")
     parser.add_argument("--quick-eval", type=non_negative_int, default=None, metavar="N",
@@ -57,6 +61,13 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
     cfg = preset(args.preset)
     if args.epochs is not None:
         cfg = cfg.replace(net={"epochs": args.epochs})
+    band = {k: tuple(v) for k, v in (("camera_distance_m", args.camera_distance),
+                                      ("camera_elevation_deg", args.camera_elevation)) if v is not None}
+    if band:  # scenes from another camera band: their own folder and their own network (config.Config.data_folder)
+        try:
+            cfg = cfg.replace(data=band)
+        except ValueError as exc:
+            parser.error(str(exc))
     os.environ[weights.CHOICE_ENV] = "trained"  # this command trains your own weights; the shipped ones stay
     rank, world = distributed_context()
     names = args.only or list(weights.KINDS)
@@ -84,7 +95,7 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
         test_dir = dataset.ensure_split(cfg, "test")
         files = sorted(test_dir.glob("scene_*.npz"))[: args.quick_eval or None]
         res = quick_evaluation(Predictor.from_cache(cfg), [dataset.load_scene(f) for f in files])
-        print(f"quick evaluation on {res['scenes']} novel test scenes ({split_dir(cfg.name, 'test').name} split): "
+        print(f"quick evaluation on {res['scenes']} novel test scenes ({split_dir(cfg, 'test').name} split): "
               f"recall {100 * res['recall']:.1f}%, precision {100 * res['precision']:.1f}%, rotation error "
               f"{res['rot_err_deg_mean']:.1f} deg (median {res['rot_err_deg_median']:.1f}), translation error "
               f"{res['trans_err_cm_mean']:.1f} cm, scale error {res['scale_err_pct_mean']:.1f}%", flush=True)

@@ -331,9 +331,9 @@ def _training_data(cfg: Config, rank: int, world: int, progress: bool, max_val_s
         torch.distributed.barrier()
     # one dict for both splits, so the automatic loss unit of the codes (targets.latent_unit) is the same
     codes = {**latent_codes(cfg, "train", progress=False), **latent_codes(cfg, "val", progress=False)}
-    train_set = NetSamples(split_dir(cfg.name, "train"), codes, cfg, augment=True, seed=cfg.net.seed,
+    train_set = NetSamples(split_dir(cfg, "train"), codes, cfg, augment=True, seed=cfg.net.seed,
                            rank=rank, world=world)
-    val_set = NetSamples(split_dir(cfg.name, "val"), codes, cfg, augment=False)
+    val_set = NetSamples(split_dir(cfg, "val"), codes, cfg, augment=False)
     if max_val_scenes is not None:
         if int(max_val_scenes) < 1:
             raise ValueError(f"max_val_scenes must be at least 1, got {max_val_scenes}")
