@@ -124,8 +124,9 @@ FACING_CLASSES = (3, 5, 6)  # camera, laptop, mug: the classes whose rotation ha
 
 
 def footprint_px(scene: dict, i: int) -> float:
-    """How many pixels object ``i`` of a scene spans: its metric diagonal seen at its depth, ``fx * scale / z``
-    (the scene's ``K``, ``scales`` in metres and ``T_cam_obj``)."""
+    """How many pixels across object ``i`` of a scene is (notebook 09): its diagonal ``scales[i]`` (m) seen at
+    its depth ``T_cam_obj[i][2, 3]`` (m), ``fx * scale / z`` with ``fx`` from ``K`` (3, 3). Why: a pinhole size
+    that groups objects without their masks (it ignores occlusion and the image border)."""
     return float(scene["K"][0, 0] * scene["scales"][i] / scene["T_cam_obj"][i][2, 3])
 
 
@@ -135,12 +136,13 @@ def facing_by_footprint(predictor, scene_list, classes=FACING_CLASSES, groups: i
 
     Why: if small images of an object hid which way it faces, the objects that cover more pixels would face
     right more often. ``predictor`` is a callable ``(rgb, depth, K) -> detections`` (no refinement);
-    ``scene_list`` an iterable of scene dicts (``dataset.load_scene``). Detections are matched to objects by
-    :func:`evaluate.match_detections`; the rotation error is the NOCS one (``compute_rt_errors``: a mug whose
-    handle is hidden only needs its up axis). Per class of ``classes``, the matched objects are split into
-    ``groups`` equal groups by :func:`footprint_px`. Returns one dict per class and group: ``class``,
-    ``px_low``, ``px_high`` (the group's footprint range, pixels), ``objects``, ``within_10deg`` (% of them
-    with a rotation error under 10 degrees) and ``median_deg``.
+    ``scene_list`` an iterable of scene dicts (``dataset.load_scene``); ``classes`` class ids (default camera,
+    laptop, mug). Detections are matched to objects by :func:`evaluate.match_detections`, and unmatched objects
+    are left out; the rotation error is the NOCS one (``compute_rt_errors``: a mug whose handle is hidden only
+    needs its up axis). Per class, the matched objects are split into ``groups`` groups of nearly equal size by
+    :func:`footprint_px`. Returns one dict per class and group, by class and then smallest group first:
+    ``class`` (its name), ``px_low``, ``px_high`` (the group's footprint range, pixels), ``objects`` (how many),
+    ``within_10deg`` (% of them with a rotation error under 10 degrees) and ``median_deg``.
     """
     if int(groups) < 1:
         raise ValueError(f"groups must be >= 1, got {groups}")
