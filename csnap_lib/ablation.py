@@ -82,7 +82,7 @@ def run_row(cfg: Config, row: str, epochs: int, progress: bool = True, max_steps
     steps, train_s = int(history["step"][-1]), float(history["time_s"][-1])
     predictor = Predictor(model, weights.load(c, "ae")[0], c, precision="fp32", score="heatmap")  # the paper's ranking
     out = evaluate_network(c, "test", progress=progress, refine_poses=False, predictor=predictor,
-                           max_scenes=max_scenes, out_dir=data_root() / "results" / f"ablation_{cfg.name}_{row}")
+                           max_scenes=max_scenes, out_dir=data_root() / "results" / f"ablation_{cfg.data_folder}_{row}")
     inputs, daux, _ = ROWS[row]
     return {"input": inputs, "depth_loss": daux, "steps": steps, "train_s": round(train_s, 1),
             "s_per_step": round(train_s / max(steps, 1), 3),

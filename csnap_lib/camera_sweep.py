@@ -66,7 +66,7 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
     ``inference.Predictor`` brings its own precision). ``settings`` are ``(which, distance_m, elevation_deg)``
     tuples (default :func:`sweep_settings`); each is scored on the first ``n_scenes`` scene draws of ``split``.
     Returns one dict per setting: ``which``, ``distance_m``, ``elevation_deg``, ``in_training_range`` (inside
-    ``cfg``'s camera band), ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact
+    ``cfg``'s camera band), ``training_band`` (that band: ``distance_m`` and ``elevation_deg`` pairs), ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact
     3D IoU; None where no scene was kept).
     """
     if int(n_scenes) < 1:
@@ -91,25 +91,26 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
             summary["iou50_exact"] = nocs_summary(results, "exact")[0]["iou50"]
         rows.append({"which": which, "distance_m": dist, "elevation_deg": elev,
                      "in_training_range": bool(d0 <= dist <= d1 and e0 <= elev <= e1),
+                     "training_band": {"distance_m": [d0, d1], "elevation_deg": [e0, e1]},
                      "scenes": len(results), "objects": objects, **{k: summary.get(k) for k in FIGURES}})
     return rows
 
 
-def plot_sweep(rows: list[dict], axes=None, cfg: Config | None = None):
+def plot_sweep(rows: list[dict], axes=None):
     """Two panels of :func:`camera_sweep`'s ``rows``: the :data:`PLOTTED` figures against the distance and
-    against the elevation, the training range shaded (``cfg``'s camera band; default the generator's).
+    against the elevation, the band the network was trained on shaded (the rows' ``training_band``).
     Returns the matplotlib figure."""
     import matplotlib.pyplot as plt  # pyplot only where a figure is drawn (the backend is the caller's)
 
     if axes is None:
         fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
     fig = axes[0].figure
-    bands = ((cfg.data.camera_distance_m, cfg.data.camera_elevation_deg) if cfg is not None
-             else (scenes.CAMERA_DISTANCE_M, scenes.CAMERA_ELEVATION_DEG))
-    for ax, which, key, band, unit in ((axes[0], "distance", "distance_m", bands[0], "m"),
-                                       (axes[1], "elevation", "elevation_deg", bands[1], "deg")):
+    band = rows[0]["training_band"] if rows else {"distance_m": scenes.CAMERA_DISTANCE_M,
+                                                  "elevation_deg": scenes.CAMERA_ELEVATION_DEG}
+    for ax, which, key, unit in ((axes[0], "distance", "distance_m", "m"),
+                                 (axes[1], "elevation", "elevation_deg", "deg")):
         part = [r for r in rows if r["which"] == which]
-        ax.axvspan(*band, color="0.9", label="training cameras")
+        ax.axvspan(*band[key], color="0.9", label="training cameras")
         for name in PLOTTED:
             ax.plot([r[key] for r in part], [np.nan if r[name] is None else r[name] for r in part], "o-", label=name)
         ax.set_xlabel(f"camera {which} ({unit})")

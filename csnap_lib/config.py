@@ -103,6 +103,11 @@ class DataConfig:
         if not 1 <= self.min_objects <= self.max_objects:
             raise ValueError(f"DataConfig needs 1 <= min_objects <= max_objects (scenes.sample_scene), got "
                              f"min_objects={self.min_objects!r}, max_objects={self.max_objects!r}")
+        for name in ("camera_distance_m", "camera_elevation_deg"):  # (1, 2), [1, 2] and (1.0, 2.0) are one band
+            band = getattr(self, name)
+            if not (isinstance(band, (tuple, list)) and len(band) == 2):
+                raise ValueError(f"DataConfig.{name} must be a (low, high) pair, got {band!r}")
+            object.__setattr__(self, name, (float(band[0]), float(band[1])))
         (d0, d1), (e0, e1) = self.camera_distance_m, self.camera_elevation_deg
         if not (0 < d0 <= d1 and 0 < e0 <= e1 < 90):
             raise ValueError("DataConfig needs 0 < low <= high for camera_distance_m (m) and 0 < low <= high < 90 "

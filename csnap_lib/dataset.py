@@ -442,8 +442,8 @@ def _stale_parameters(out: Path, params: dict) -> str | None:
     if old.get("split") != params["split"]:
         raise ValueError(f"{out} holds the {old.get('split')!r} split, not {params['split']!r}: another output "
                          f"folder, or delete its scenes and manifest to generate the split here")
-    diff = [f"{k} {old.get(k)!r} -> {v!r}" if k != "metric_extent_range" else "metric_extent_range"
-            for k, v in params.items() if old.get(k) != v]
+    diff = [f"{k} {old.get(k)!r} -> {params.get(k)!r}" if k != "metric_extent_range" else "metric_extent_range"
+            for k in [*params, *(k for k in old if k not in params)] if old.get(k) != params.get(k)]
     return ", ".join(diff) or None
 
 

@@ -147,8 +147,9 @@ def nocs_result(scene: dict, detections, min_visible_pixels: int = 0) -> dict:
 
 
 def default_out_dir(cfg: Config, split: str) -> Path:
-    """Where the evaluation writes its figures and table: ``results/<preset>_<split>/`` under the data root."""
-    return data_root() / "results" / f"{cfg.name}_{split}"
+    """Where the evaluation writes its figures and table: ``results/<preset>_<split>/`` under the data root
+    (``Config.data_folder`` for the preset: a network of another camera band keeps its own results)."""
+    return data_root() / "results" / f"{cfg.data_folder}_{split}"
 
 
 def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, out_dir=None,

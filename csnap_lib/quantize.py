@@ -172,7 +172,7 @@ def calibration_scenes(cfg: Config, n: int = CALIBRATION_SCENES, progress: bool 
     train = split_dir(cfg, "train")
     files = sorted(train.glob("scene_*.npz"))[:n] if train.is_dir() else []
     if len(files) < n:
-        out = cache_dir() / "calibration" / cfg.name
+        out = cache_dir() / "calibration" / cfg.data_folder
         dataset.generate(cfg, "train", n, cfg.scene_seed("train"), out, progress=progress)
         files = sorted(out.glob("scene_*.npz"))[:n]
     return [dataset.load_scene(f) for f in files]

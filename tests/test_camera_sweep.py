@@ -7,7 +7,7 @@ import pytest
 from test_evaluate import gt_detections
 
 from csnap_lib import camera_sweep, dataset, geometry, paths, render, scenes, weights
-from csnap_lib.config import preset
+from csnap_lib.config import FINGERPRINT_NEUTRAL, DataConfig, preset
 
 CFG = preset("tiny")
 
@@ -123,5 +123,25 @@ def test_the_sweep_reads_the_training_band_from_the_config():
     assert rows[0]["in_training_range"]
     assert not camera_sweep.camera_sweep(lambda *a: [], CFG, n_scenes=1, settings=settings,
                                          progress=False)[0]["in_training_range"]
-    fig = camera_sweep.plot_sweep(rows, cfg=CFG.replace(data=WIDE))
-    assert len(fig.axes) == 2
+    assert rows[0]["training_band"] == {"distance_m": [0.4, 1.8], "elevation_deg": [15.0, 80.0]}
+    fig = camera_sweep.plot_sweep(rows)
+    spans = [p.get_bbox() for p in fig.axes[0].patches]  # the shaded band of the distance panel (data units)
+    assert len(spans) == 1 and np.allclose([spans[0].x0, spans[0].x1], [0.4, 1.8])
+
+
+def test_the_default_band_is_written_once():
+    d = DataConfig()
+    assert d.camera_distance_m == scenes.CAMERA_DISTANCE_M and d.camera_elevation_deg == scenes.CAMERA_ELEVATION_DEG
+    assert FINGERPRINT_NEUTRAL["data"] == {"camera_distance_m": list(scenes.CAMERA_DISTANCE_M),
+                                           "camera_elevation_deg": list(scenes.CAMERA_ELEVATION_DEG)}
+    # a band written with ints, floats or a list is one band: one folder, one key
+    same = [preset("course").replace(data={"camera_distance_m": b}) for b in ((1, 2), (1.0, 2.0), [1, 2.0])]
+    assert len({c.data_folder for c in same}) == 1 and len({weights.fingerprint(c, "net") for c in same}) == 1
+
+
+def test_a_folder_of_another_band_is_stale_for_the_default_one(tmp_path):
+    dataset.generate(CFG.replace(data=WIDE), "test", 1, CFG.scene_seed("test"), tmp_path, workers=1, progress=False)
+    default = dataset.split_parameters(CFG, "test", CFG.scene_seed("test"))
+    assert "camera_distance_m" in (dataset._stale_parameters(tmp_path, default) or "")
+    wide = dataset.split_parameters(CFG.replace(data=WIDE), "test", CFG.scene_seed("test"))
+    assert dataset._stale_parameters(tmp_path, wide) is None
