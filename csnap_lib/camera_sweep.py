@@ -27,7 +27,6 @@ from tqdm.auto import tqdm
 from . import dataset, geometry, scenes
 from .config import Config
 from .evaluate import match_detections, nocs_result, nocs_summary
-from .metrics.iou_pose import compute_rt_errors
 from .targets import min_pixels_at
 
 # the distances are swept at SWEEP_ELEVATION_DEG, the elevations at SWEEP_DISTANCE_M
@@ -121,9 +120,6 @@ def plot_sweep(rows: list[dict], axes=None):
     return fig
 
 
-FACING_CLASSES = (3, 5, 6)  # camera, laptop, mug: the classes whose rotation has a facing to get right
-
-
 def footprint_px(scene: dict, i: int) -> float:
     """How many pixels across object ``i`` of a scene is (notebook 09): its diagonal ``scales[i]`` (m) seen at
     its depth ``T_cam_obj[i][2, 3]`` (m), ``fx * scale / z`` with ``fx`` from ``K`` (3, 3). Why: a pinhole size
@@ -131,7 +127,7 @@ def footprint_px(scene: dict, i: int) -> float:
     return float(scene["K"][0, 0] * scene["scales"][i] / scene["T_cam_obj"][i][2, 3])
 
 
-def facing_by_footprint(predictor, scene_list, classes=FACING_CLASSES, groups: int = 3) -> list[dict]:
+def facing_by_footprint(predictor, scene_list, classes=geometry.FACING_CLASS_IDS, groups: int = 3) -> list[dict]:
     """The rotation error of ``predictor``'s matched detections against the objects' pixel footprint
     (notebook 09).
 
@@ -139,8 +135,9 @@ def facing_by_footprint(predictor, scene_list, classes=FACING_CLASSES, groups: i
     right more often. ``predictor`` is a callable ``(rgb, depth, K) -> detections`` (no refinement);
     ``scene_list`` an iterable of scene dicts (``dataset.load_scene``); ``classes`` class ids (default camera,
     laptop, mug). Detections are matched to objects by :func:`evaluate.match_detections`, and unmatched objects
-    are left out; the rotation error is the NOCS one (``compute_rt_errors``: a mug whose handle is hidden only
-    needs its up axis). Per class, the matched objects are split into ``groups`` groups of nearly equal size by
+    are left out; the rotation error follows the NOCS symmetry rule (``geometry.rotation_error_deg`` with
+    ``geometry.is_symmetric``: a mug whose handle is hidden only needs its up axis), as in
+    :func:`evaluate.quick_evaluation`. Per class, the matched objects are split into ``groups`` groups of nearly equal size by
     :func:`footprint_px`. Returns one dict per class and group, by class and then smallest group first:
     ``class`` (its name), ``px_low``, ``px_high`` (the group's footprint range, pixels), ``objects`` (how many),
     ``within_10deg`` (% of them with a rotation error under 10 degrees) and ``median_deg``.
@@ -155,11 +152,9 @@ def facing_by_footprint(predictor, scene_list, classes=FACING_CLASSES, groups: i
             c = int(scene["class_ids"][i])
             if c not in found:
                 continue
-            d = dets[k]
-            pred = geometry.make_pose(d.R * d.s, d.t)
-            truth = geometry.make_pose(scene["T_cam_obj"][i][:3, :3] * scene["scales"][i], scene["T_cam_obj"][i][:3, 3])
-            deg, _ = compute_rt_errors(pred, truth, c, int(scene["handle_visible"][i]))
-            found[c].append((footprint_px(scene, i), float(deg)))
+            sym = geometry.is_symmetric(c, bool(scene["handle_visible"][i]))
+            deg = geometry.rotation_error_deg(dets[k].R, scene["T_cam_obj"][i][:3, :3], symmetric=sym)
+            found[c].append((footprint_px(scene, i), deg))
     rows = []
     for c in classes:
         if not found[c]:

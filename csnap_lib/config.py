@@ -118,9 +118,9 @@ class DataConfig:
     def default_cameras(self) -> bool:
         """Whether the camera band is the generator's default (``scenes.CAMERA_DISTANCE_M`` and
         ``CAMERA_ELEVATION_DEG``), the band every shipped network was trained on."""
-        neutral = FINGERPRINT_NEUTRAL["data"]
-        return ([float(x) for x in self.camera_distance_m] == neutral["camera_distance_m"]
-                and [float(x) for x in self.camera_elevation_deg] == neutral["camera_elevation_deg"])
+        neutral = FINGERPRINT_NEUTRAL["data"]  # lists, as a stored configuration holds them
+        return (list(self.camera_distance_m) == neutral["camera_distance_m"]
+                and list(self.camera_elevation_deg) == neutral["camera_elevation_deg"])
 
 
 @dataclass(frozen=True)

@@ -377,10 +377,8 @@ def split_parameters(cfg: Config, split: str, seed: int) -> dict:
     new ``shapes.GENERATOR_VERSION``.
     """
     cats, distractors = instance_seeds(cfg, split)
-    band = {"camera_distance_m": list(cfg.data.camera_distance_m),
-            "camera_elevation_deg": list(cfg.data.camera_elevation_deg)}
-    if cfg.data.default_cameras:
-        band = {}
+    band = {} if cfg.data.default_cameras else {"camera_distance_m": list(cfg.data.camera_distance_m),
+                                                 "camera_elevation_deg": list(cfg.data.camera_elevation_deg)}
     return json.loads(json.dumps({
         "format_version": FORMAT_VERSION,
         "generator_version": shapes.GENERATOR_VERSION,

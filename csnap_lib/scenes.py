@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 
 from . import geometry, shapes
+from .config import DataConfig
 
 # Largest metric dimension of each category in metres (the range instances are scaled to).
 # Sources: everyday objects -- a mug 8-12 cm, a laptop 25-40 cm wide, a bottle 16-30 cm tall.
@@ -73,8 +74,8 @@ def random_color(rng: np.random.Generator, sat=(0.25, 0.9), val=(0.35, 0.95)) ->
     return colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(*sat), rng.uniform(*val))
 
 
-CAMERA_DISTANCE_M = (0.55, 1.3)  # from the look-at point (config.DataConfig.camera_distance_m's default)
-CAMERA_ELEVATION_DEG = (25.0, 65.0)  # above the table plane (config.DataConfig.camera_elevation_deg's default)
+CAMERA_DISTANCE_M = DataConfig.camera_distance_m  # the default band (m from the look-at point), one place for it
+CAMERA_ELEVATION_DEG = DataConfig.camera_elevation_deg  # and its elevations above the table plane (degrees)
 
 
 def sample_camera(rng: np.random.Generator, distance_m=CAMERA_DISTANCE_M,
