@@ -341,6 +341,31 @@ def test_yaw_search_keeps_a_right_pose_and_refine_detections_uses_it_by_class():
         refine.yaw_search(P, R0, t0, S, depth, K, n_hypotheses=0)
 
 
+def test_yaw_search_turns_at_the_refined_translation_for_laptops_only(monkeypatch):
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(4))
+    R0, t0 = perturb(R, t, np.random.default_rng(5), deg=1.5, cm=0.8)
+    res = refine.yaw_search(P, R0, t0, S, depth, K, turn_from="refined")
+    assert res.yaw_turn_deg == 0.0 and errors(res.R, res.t, R, t)[0] < 3.0  # a right pose stays
+    with pytest.raises(ValueError, match="turn_from"):
+        refine.yaw_search(P, R0, t0, S, depth, K, turn_from="observed")
+    starts = {}  # class id -> the turn_from its yaw search got
+
+    def recording(*args, turn_from="predicted", **kwargs):
+        starts[round(float(args[3]), 6)] = turn_from  # the scale tells the detections apart
+        return real(*args, turn_from=turn_from, **kwargs)
+    real = refine.yaw_search
+    monkeypatch.setattr(refine, "yaw_search", recording)
+    laptop, mug, camera_id = (G.CLASS_NAMES.index(n) for n in ("laptop", "mug", "camera"))
+    assert refine.TURN_FROM_REFINED_CLASS_IDS == (laptop,)
+    dets = [Det(R0, t0, S + 0.001 * k, P, class_id=c) for k, c in enumerate((camera_id, laptop, mug, 1))]
+    refine.refine_detections(dets, depth, K, exclude_others=False, threads=1)
+    assert starts == {round(S, 6): "predicted", round(S + 0.001, 6): "refined", round(S + 0.002, 6): "predicted"}
+    starts.clear()
+    refine.refine_detections(dets, depth, K, exclude_others=False, threads=1, turn_from_refined_classes=())
+    assert set(starts.values()) == {"predicted"} and len(starts) == 3  # the bottle (1) gets plain ICP
+
+
 # -------------------------------------------------------------------------------------------- shape fit
 class BoxDecoder:
     """A differentiable stand-in for the shape decoder: code (B, 3) = log of the box extents over EXTENTS."""

@@ -24,7 +24,8 @@ code does not contain it, so this package is the course's own version, kept shor
 7. **Turn round, then refine** (:func:`yaw_search`, the course's addition, for the classes without a symmetry
    about the up axis: camera, laptop, mug). The model turned about its up axis in 15-degree steps is scored
    against the depth; the best turns get a few ICP updates each, the best of them the rest, and the
-   best-explaining result is kept.
+   best-explaining result is kept. A laptop's turns sit at the refined translation, the others' at the
+   predicted one.
 
 Model normals, needed to reject pairs whose surfaces disagree (an object's side against the table top), come
 from a local plane fit of the canonical cloud.
@@ -52,10 +53,10 @@ from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k,
 from .icp import RefineResult, refine_pose
 from .icp import _exp_so3 as _exp_so3  # re-exported: the tests use refine._exp_so3
 from .shape_fit import ShapeFitResult, fit_shape, fit_shapes
-from .yaw import YAW_SEARCH_CLASS_IDS, yaw_search
+from .yaw import TURN_FROM_REFINED_CLASS_IDS, YAW_SEARCH_CLASS_IDS, yaw_search
 
-__all__ = ["YAW_SEARCH_CLASS_IDS", "PosedDetection", "RefineResult", "ShapeFitResult", "estimate_normals",
-           "fit_shape", "fit_shapes", "refine_detections", "refine_pose", "yaw_search"]
+__all__ = ["TURN_FROM_REFINED_CLASS_IDS", "YAW_SEARCH_CLASS_IDS", "PosedDetection", "RefineResult", "ShapeFitResult",
+           "estimate_normals", "fit_shape", "fit_shapes", "refine_detections", "refine_pose", "yaw_search"]
 
 
 class PosedDetection(Protocol):
@@ -181,6 +182,7 @@ def _thread_count(threads: int | None, n_jobs: int, kwargs: Mapping) -> int:
 def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], depth, K, *,
                       exclude_others: bool = True, return_results: bool = False,
                       yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
+                      turn_from_refined_classes: Sequence[int] = TURN_FROM_REFINED_CLASS_IDS,
                       shape_decoder=None, shape_kwargs: Mapping | None = None, threads: int | None = None,
                       **kwargs):
     """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 10).
@@ -192,7 +194,8 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     detection's predicted box but outside this one's are ignored, so that a neighbour's surface inside
     the enlarged crop does not pull the pose; points inside both boxes are kept (they may well be ours).
     A detection whose ``class_id`` is in ``yaw_search_classes`` (default camera, laptop, mug) is refined with
-    :func:`yaw_search`, any other with :func:`refine_pose`; pass ``yaw_search_classes=()`` for plain ICP.
+    :func:`yaw_search`, any other with :func:`refine_pose`; pass ``yaw_search_classes=()`` for plain ICP. The
+    searched classes in ``turn_from_refined_classes`` (default: laptop) get ``yaw_search(turn_from="refined")``.
     With a ``shape_decoder`` (the shape auto-encoder) each detection's shape code and scale are then fitted to
     the depth at the refined pose with :func:`fit_shape` (``shape_kwargs`` go to it; a detection needs a
     ``code``); an accepted fit replaces ``code``, ``points_canon`` and ``s`` (and a Detection's ``size``,
@@ -211,13 +214,15 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     inside = _box_masks(poses, d, Kc) if exclude_others and len(detections) > 1 else []
     user_mask = kwargs.pop("exclude_mask", None)
     searched = {int(c) for c in yaw_search_classes}
+    from_refined = {int(c) for c in turn_from_refined_classes}
     d_icp = d.astype(np.float32)  # the ICP's depth
     jobs, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = _exclusion_mask(i, inside, user_mask, d.shape)
         cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
         fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
-        jobs.append((fit, P, R, t, s, d_icp, Kc, mask, kwargs))
+        at_refined = fit is yaw_search and int(cid) in from_refined
+        jobs.append((fit, P, R, t, s, d_icp, Kc, mask, kwargs | {"turn_from": "refined"} if at_refined else kwargs))
         masks.append(mask)
     workers = _thread_count(threads, len(jobs), kwargs)
     if workers > 1:  # numpy and the k-d trees release the GIL for their loops

@@ -34,6 +34,10 @@ from .icp import (
 # the classes without a symmetry about the up axis: camera, laptop, mug
 YAW_SEARCH_CLASS_IDS = tuple(c for c in range(1, len(geometry.CLASS_NAMES))
                              if c not in geometry.SYMMETRIC_CLASS_IDS)
+# the classes whose turns sit at the refined translation (yaw_search's turn_from="refined"): the laptops
+# (docs/experiments.md, "Laptops turned at the refined translation")
+TURN_FROM_REFINED_CLASS_IDS = (geometry.CLASS_NAMES.index("laptop"),)
+TURN_FROM = ("predicted", "refined")
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,7 +55,9 @@ class _TurnScorer:
     free_space_weight: float
 
 
-def _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight) -> None:
+def _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight, turn_from="predicted") -> None:
+    if turn_from not in TURN_FROM:
+        raise ValueError(f"yaw_search: turn_from must be one of {TURN_FROM}, got {turn_from!r}")
     if int(n_hypotheses) < 1 or int(candidates) < 0:
         raise ValueError(f"yaw_search: n_hypotheses must be >= 1 and candidates >= 0, got {n_hypotheses}, "
                          f"{candidates}")
@@ -92,7 +98,7 @@ def _turn_score(each: np.ndarray, free: float, informative: np.ndarray) -> float
 
 def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candidates: int = 5,
                margin: float = 0.9, free_space_weight: float = 4.0, exclude_mask=None,
-               screen_iterations: int | None = 3, **kwargs) -> RefineResult:
+               screen_iterations: int | None = 3, turn_from: str = "predicted", **kwargs) -> RefineResult:
     """:func:`refine_pose`, and the same ICP started from the object turned about its own up axis (notebook 10).
 
     ICP is local: it cannot turn round a camera, laptop or mug that the network placed facing the wrong way
@@ -106,7 +112,12 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     candidate first gets that many ICP updates, and only the best-scoring one runs the rest of them (``None``:
     every candidate runs them all). Why: the ranking after a few updates is the final one nearly always, and
     the other candidates' updates cost most of the search's time (docs/experiments.md, "Screened yaw
-    candidates"). ``kwargs`` go to :func:`refine_pose`
+    candidates"). ``turn_from`` says where the turns sit: ``"predicted"`` (default) turns the predicted pose,
+    ``"refined"`` the predicted rotation at the refined pose's translation. Why: the ICP may tilt a pose that
+    faces the wrong way, so the turned rotation is always the predicted one; but a laptop's predicted centre is
+    often a few centimetres off, and its turns then score unfairly (:func:`refine_detections` picks the start
+    by class; docs/experiments.md, "Laptops turned at the refined translation"). ``kwargs`` go to
+    :func:`refine_pose`
     (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
     turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
     The ``margin`` below 1 keeps the true pose of a mug, whose turns explain a small image almost equally well,
@@ -114,7 +125,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     the chosen start. The defaults were chosen on the validation split (see
     docs/experiments.md, "Yaw search" and "Rotation read up first; five yaw candidates").
     """
-    _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight)
+    _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight, turn_from)
     base_fit = _fit_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
     base = _refine_result(base_fit)
     if int(n_hypotheses) == 1 or int(candidates) == 0:
@@ -127,10 +138,10 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
         return base
 
     angles = 2.0 * np.pi * np.arange(int(n_hypotheses)) / int(n_hypotheses)
-    # the turns start from the predicted pose, not the refined one: the ICP may have shifted and tilted that to
-    # fit the wrong orientation
+    # the turns start from the predicted rotation, not the refined one: the ICP may have tilted that to fit the
+    # wrong orientation; the translation is the predicted one or, with turn_from="refined", the refined one
     R_in = geometry.svd_plus(np.asarray(R, dtype=np.float64))
-    t_in = np.asarray(t, dtype=np.float64).reshape(3)
+    t_in = np.asarray(t if turn_from == "predicted" else base.t, dtype=np.float64).reshape(3)
     turned = np.stack([R_in @ geometry.rot_y(a) for a in angles])  # (T, 3, 3)
     each, free = _turn_terms(scorer, turned, np.broadcast_to(t_in, (len(turned), 3)))  # (T, n), (T,)
     # only the observed points that some turn explains tell the turns apart (the table and the neighbours
