@@ -65,8 +65,9 @@ def camera_sweep(predictor, cfg: Config, n_scenes: int = 20, split: str = "test"
     ``inference.Predictor`` brings its own precision). ``settings`` are ``(which, distance_m, elevation_deg)``
     tuples (default :func:`sweep_settings`); each is scored on the first ``n_scenes`` scene draws of ``split``.
     Returns one dict per setting: ``which``, ``distance_m``, ``elevation_deg``, ``in_training_range`` (inside
-    ``cfg``'s camera band), ``training_band`` (that band: ``distance_m`` and ``elevation_deg`` pairs), ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact
-    3D IoU; None where no scene was kept).
+    ``cfg``'s camera band), ``training_band`` (that band: ``distance_m`` and ``elevation_deg`` pairs),
+    ``scenes``, ``objects`` and the :data:`FIGURES` in % (``iou50_exact`` with the exact 3D IoU; None where no
+    scene was kept).
     """
     if int(n_scenes) < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
@@ -137,8 +138,8 @@ def facing_by_footprint(predictor, scene_list, classes=geometry.FACING_CLASS_IDS
     laptop, mug). Detections are matched to objects by :func:`evaluate.match_detections`, and unmatched objects
     are left out; the rotation error follows the NOCS symmetry rule (``geometry.rotation_error_deg`` with
     ``geometry.is_symmetric``: a mug whose handle is hidden only needs its up axis), as in
-    :func:`evaluate.quick_evaluation`. Per class, the matched objects are split into ``groups`` groups of nearly equal size by
-    :func:`footprint_px`. Returns one dict per class and group, by class and then smallest group first:
+    :func:`evaluate.quick_evaluation`. Per class, the matched objects are split into ``groups`` groups of nearly
+    equal size by :func:`footprint_px`. Returns one dict per class and group, by class and then smallest group first:
     ``class`` (its name), ``px_low``, ``px_high`` (the group's footprint range, pixels), ``objects`` (how many),
     ``within_10deg`` (% of them with a rotation error under 10 degrees) and ``median_deg``.
     """

@@ -19,7 +19,8 @@ than the last points of accuracy (a live widget, a quick look):
 :func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere; int8 runs
 only when asked for, because it costs the refinement accuracy on cameras: it moves the regressed translation
 and scale by about half a centimetre and a percent, enough to tip some of the yaw search's choices
-(docs/experiments.md, "int8 inference" and "int8 recipes, and why the cameras lose points"). The ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
+(docs/experiments.md, "int8 inference" and "int8 recipes, and why the cameras lose points").
+The ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
 ``inference.Predictor(precision=...)`` and ``python -m csnap_lib.evaluate --precision`` take the same names.
 """
 

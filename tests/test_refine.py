@@ -349,7 +349,7 @@ def test_yaw_search_turns_at_the_refined_translation_for_laptops_only(monkeypatc
     assert res.yaw_turn_deg == 0.0 and errors(res.R, res.t, R, t)[0] < 3.0  # a right pose stays
     with pytest.raises(ValueError, match="turn_from"):
         refine.yaw_search(P, R0, t0, S, depth, K, turn_from="observed")
-    starts = {}  # class id -> the turn_from its yaw search got
+    starts = {}  # a detection's scale -> the turn_from its yaw search got
 
     def recording(*args, turn_from="predicted", **kwargs):
         starts[round(float(args[3]), 6)] = turn_from  # the scale tells the detections apart

@@ -215,14 +215,15 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     user_mask = kwargs.pop("exclude_mask", None)
     searched = {int(c) for c in yaw_search_classes}
     from_refined = {int(c) for c in turn_from_refined_classes}
+    refined_start = {**kwargs, "turn_from": "refined"}  # yaw_search's arguments for those classes
     d_icp = d.astype(np.float32)  # the ICP's depth
     jobs, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = _exclusion_mask(i, inside, user_mask, d.shape)
         cid = det.get("class_id") if isinstance(det, Mapping) else getattr(det, "class_id", None)
         fit = yaw_search if cid is not None and int(cid) in searched else refine_pose
-        at_refined = fit is yaw_search and int(cid) in from_refined
-        jobs.append((fit, P, R, t, s, d_icp, Kc, mask, kwargs | {"turn_from": "refined"} if at_refined else kwargs))
+        args = refined_start if fit is yaw_search and int(cid) in from_refined else kwargs
+        jobs.append((fit, P, R, t, s, d_icp, Kc, mask, args))
         masks.append(mask)
     workers = _thread_count(threads, len(jobs), kwargs)
     if workers > 1:  # numpy and the k-d trees release the GIL for their loops
