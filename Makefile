@@ -18,7 +18,7 @@ PORT ?= 8888
 # the Jupyter kernel of the course venv, under its own name (the notebooks' metadata names it)
 KERNEL := csnap-course
 
-.PHONY: setup system-packages lab test unit notebooks student course weights ship-weights bench lint clean-data
+.PHONY: setup system-packages lab test unit notebooks student course weights ship-weights int8-weights bench lint clean-data
 
 setup: system-packages $(STAMP)
 
@@ -86,8 +86,14 @@ weights: setup
 # replace the shipped weights and MANIFEST.json with your trained ones (evaluates them on the test split)
 ship-weights: setup
 	$(RUN) $(PY) -m csnap_lib.weights ship --preset course
-	CSNAP_WEIGHTS=shipped $(RUN) $(PY) -m csnap_lib.evaluate --preset course --split test --json results/course_test_shipped.json
+	CSNAP_WEIGHTS=shipped $(RUN) $(PY) -m csnap_lib.evaluate --preset course --split test --precision fp32 --json results/course_test_shipped.json
 	$(RUN) $(PY) -m csnap_lib.weights ship --preset course --figures results/course_test_shipped.json
+	$(MAKE) int8-weights
+
+# the int8 weights belong to one float network: shipping a new one drops them, and this makes them again
+int8-weights: setup
+	$(RUN) $(PY) -m csnap_lib.train.int8 finetune --preset course --out results/int8_course.pt
+	$(RUN) $(PY) -m csnap_lib.train.int8 ship --preset course results/int8_course.pt
 
 bench: setup
 	@mkdir -p results

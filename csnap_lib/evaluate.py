@@ -33,7 +33,7 @@ from .inference import SCORE_MODES, Predictor
 from .losses import chamfer_distance
 from .models.autoencoder import reconstruct
 from .paths import REPO_ROOT, data_root, ensure_dir
-from .quantize import PRECISIONS, choose_precision
+from .quantize import PRECISIONS
 from .targets import min_pixels_at
 from .utils import atomic_write
 from .viz.metrics_plots import plot_ap_curves
@@ -181,7 +181,7 @@ def evaluate_network(cfg: Config, split: str = "test", progress: bool = True, ou
     if workers > 1:
         run = _parallel_run(files, cfg, (precision, score), refine_poses, fit_shapes, workers, progress,
                             f"evaluating {cfg.name}/{split}")
-        used = choose_precision(precision)  # what each worker's Predictor.from_cache resolves it to
+        used = run.precision  # what the workers' Predictor.from_cache resolved it to
     else:
         predictor = Predictor.from_cache(cfg, precision=precision, score=score) if predictor is None else predictor
         used = getattr(predictor, "precision", None)
@@ -265,11 +265,13 @@ class _SplitRun:
         self.canon_ref, self.cam_ref, self.n_fitted = [], [], 0
         self.t_net = self.t_rec = self.t_ref = 0.0
         self.n_ref = 0
+        self.precision = None  # the predictor's arithmetic (fp32, bf16 or int8)
 
     def add_scene(self, scene: dict, predictor, cfg: Config, refine_poses: bool, decoder) -> None:
         """Predict one scene, refine (when asked) and keep its results and its matched objects' clouds."""
         h, w = scene["depth"].shape
         dets = predictor(scene["rgb"], scene["depth"], scene["K"])
+        self.precision = getattr(predictor, "precision", None)
         self.t_net += predictor.timings["network_ms"]
         self.t_rec += predictor.timings["reconstruction_ms"]
         t0 = time.perf_counter()
@@ -302,6 +304,7 @@ class _SplitRun:
             getattr(self, name).extend(getattr(other, name))
         for name in ("n_fitted", "t_net", "t_rec", "t_ref", "n_ref"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.precision = self.precision or other.precision
 
     def chamfers(self, canon: list, cam: list) -> dict:
         """Chamfer distances of the matched objects' clouds ``canon`` / ``cam`` to the truth, per category."""

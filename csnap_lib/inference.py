@@ -360,9 +360,10 @@ class Predictor:
     see docs/experiments.md, "The semantic head against distractor peaks").
 
     ``precision``: the network's arithmetic (``quantize.choose_precision``). ``"auto"`` (default) is bf16 on a
-    CPU with native bf16 and fp32 elsewhere; ``"int8"`` runs ``quantize.int8_model``, about twice as fast on an
-    AVX2 CPU, with the refined figures a few points lower (notebook 08; docs/experiments.md, "int8 inference").
-    ``self.precision`` holds the path chosen.
+    CPU with native bf16 and fp32 elsewhere. ``"int8"`` runs ``quantize.int8_model``: the fine-tuned int8 weights
+    where they exist (the shipped network has them), else calibrated ones. It takes about two thirds of fp32's
+    time on an AVX2 CPU (notebook 08; docs/experiments.md, "int8 fine-tuned"). ``self.precision`` holds the
+    path chosen.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,

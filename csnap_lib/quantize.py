@@ -7,19 +7,26 @@ than the last points of accuracy (a live widget, a quick look):
 
 1. **Prepare.** The BatchNorm-folded network (backbone and fused heads) is traced with PyTorch's FX graph mode
    quantization for x86 (``torch.ao.quantization``, the ``fbgemm`` kernels). The convolutions of the ResNet
-   layers, the FPN and the heads get int8 weights (one scale per output channel) and int8 activations (one
-   scale per tensor). Three parts stay in fp32 (:data:`FLOAT_MODULES`). The depth stem reads metres, and one
-   8-bit step of the normalised depth would be about 1.5 cm. The RGB stem has 3 input channels, too few for
-   the int8 kernels to gain. The 1x1 predictors write metres and shape codes side by side.
+   layers and the FPN get int8 weights (one scale per output channel) and int8 activations (one scale per
+   tensor). Three parts stay in fp32 (:data:`FLOAT_MODULES`). The depth stem reads metres, and one 8-bit step
+   of the normalised depth would be about 1.5 cm. The RGB stem has 3 input channels, too few for the int8
+   kernels to gain. The heads write metres and shape codes side by side; in int8 they cost the 2 cm figures
+   several points (docs/experiments.md, "int8 fine-tuned").
 2. **Calibrate.** Observers record the range of every activation on a few training scenes (``calibration``),
    the same preprocessing the predictor uses.
 3. **Convert.** The observed ranges become the int8 scales. The result is cached under
    ``<data root>/cache/int8``, keyed by the weights, so the next predictor skips the calibration.
 
-:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere; int8 runs
-only when asked for, because it costs the refinement accuracy on cameras: it moves the regressed translation
-and scale by about half a centimetre and a percent, enough to tip some of the yaw search's choices
-(docs/experiments.md, "int8 inference" and "int8 recipes, and why the cameras lose points").
+Calibration alone costs the refinement accuracy on cameras: it moves the regressed translation and scale by
+about half a centimetre and a percent, enough to tip some of the yaw search's choices (docs/experiments.md,
+"int8 recipes, and why the cameras lose points"). ``train.int8`` recovers most of it with quantization-aware
+training: a short run of the training loss through the int8 rounding, so that the weights learn to live
+with it (``python -m csnap_lib.train.int8 finetune``). Its result is a file of int8 weights of its own,
+shipped beside the float network, which :func:`int8_model` loads instead of calibrating.
+
+:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere. int8 runs
+only when asked for: even fine-tuned, it moves some refined figures by more than a point (docs/experiments.md,
+"int8 fine-tuned").
 The ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
 ``inference.Predictor(precision=...)`` and ``python -m csnap_lib.evaluate --precision`` take the same names.
 """
@@ -29,6 +36,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import os
+import pickle
 import warnings
 from pathlib import Path
 
@@ -36,18 +44,20 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import dataset
+from . import dataset, weights
 from .config import Config
 from .models.centersnap import CenterSnap, inference_model
-from .paths import cache_dir, ensure_dir, split_dir
+from .paths import cache_dir, ensure_dir, split_dir, weights_dir
 from .utils import atomic_write, cpu_has_bf16
 
 PRECISIONS = ("auto", "fp32", "bf16", "int8")
 PRECISION_ENV = "CSNAP_PRECISION"
 ENGINE = "fbgemm"  # PyTorch's x86 int8 kernels; as fast as onednn within the spread (docs/experiments.md, "int8 inference")
-FLOAT_MODULES = ("backbone.depth_stem", "backbone.rgb_stem", "heads.predictors")  # kept fp32 (see above)
+FLOAT_MODULES = ("backbone.depth_stem", "backbone.rgb_stem", "heads")  # kept fp32 (see above)
 CALIBRATION_SCENES = 16  # training scenes whose activations set the int8 scales
-CACHE_VERSION = 2  # bump when the quantization recipe changes: old cache files are then ignored
+CACHE_VERSION = 3  # bump when the quantization recipe changes: old cache files are then ignored
+FINETUNE_VERSION = 1  # of the fine-tuned files (``train.int8``): bump when their recipe or layout changes
+INT8_KIND = "int8"  # the kind of a fine-tuned file's entry in the shipped weights' manifest
 
 
 def int8_available() -> bool:
@@ -61,10 +71,10 @@ def choose_precision(precision: str = "auto", device=None) -> str:
     ``device`` is a str, a ``torch.device`` or None (CUDA when available, else the CPU).
 
     ``"auto"`` reads ``CSNAP_PRECISION`` first; unset, it is ``"bf16"`` on CUDA (autocast) and on CPUs with
-    native bf16, ``"fp32"`` otherwise. int8 is never automatic: it cuts the network's time by a third to a half
-    on an AVX2 CPU but loses points after the refinement (docs/experiments.md, "int8 inference"). A ``ValueError`` names the
-    problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and int8
-    runs on the CPU only.
+    native bf16, ``"fp32"`` otherwise. int8 runs only when asked for. Why: even fine-tuned, it moves some
+    refined figures by more than a point (docs/experiments.md, "int8 fine-tuned"). A ``ValueError`` names
+    the problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and
+    int8 runs on the CPU only.
     """
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     if precision not in PRECISIONS:
@@ -111,13 +121,17 @@ def _without_identities(module: nn.Module) -> nn.Module:
 
 class Int8CenterSnap(nn.Module):
     """A :class:`CenterSnap` whose backbone and heads run in int8: the same ``forward(rgb, depth)`` contract
-    and the same float32 output dict (``models.centersnap``), from :func:`int8_model` (notebook 08)."""
+    and the same float32 output dict (``models.centersnap``), from :func:`int8_model` (notebook 08).
 
-    def __init__(self, fast: CenterSnap, core: nn.Module):
+    ``source`` says where the int8 weights came from: ``"finetuned"`` (``train.int8``) or ``"calibrated"``.
+    """
+
+    def __init__(self, fast: CenterSnap, core: nn.Module, source: str = "calibrated"):
         super().__init__()
         self.float_model = fast  # its input checks, normalisation, padding and output layout
         self.core = core
         self.stride = fast.stride
+        self.source = source
 
     def inputs(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``rgb (B, 3, H, W)`` in [0, 1] and ``depth (B, 1, H, W)`` in metres, checked, normalised and padded
@@ -150,7 +164,32 @@ def _prepared(fast: CenterSnap, example: tuple):
         return prepare_fx(core, _qconfig_mapping(), example)
 
 
-def _converted(prepared) -> nn.Module:
+def prepared_for_training(fast: CenterSnap, example: tuple):
+    """The core of the folded model ``fast`` prepared for quantization-aware training (``train.int8``).
+
+    The same layout as :func:`int8_model` (:data:`FLOAT_MODULES` kept float), with PyTorch's x86 QAT defaults:
+    every forward pass rounds the weights (per channel) and activations (per tensor) as int8 would, and the
+    gradients pass the rounding straight through. ``example`` is one ``(x, d)`` input of the core.
+    """
+    from torch.ao.quantization import get_default_qat_qconfig_mapping  # see _prepared
+    from torch.ao.quantization.quantize_fx import prepare_qat_fx
+    mapping = get_default_qat_qconfig_mapping(ENGINE)
+    for name in FLOAT_MODULES:
+        mapping = mapping.set_module_name(name, None)
+    core = _without_identities(_Core(copy.deepcopy(fast)).train())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return prepare_qat_fx(core, mapping, example)
+
+
+def example_inputs(fast: CenterSnap, cfg: Config) -> tuple:
+    """A zero image at ``cfg.image_size`` as the int8 core's ``(x, d)`` inputs: what FX traces."""
+    h, w = cfg.image_size
+    return Int8CenterSnap(fast, nn.Identity()).inputs(torch.zeros(1, 3, h, w), torch.ones(1, 1, h, w))
+
+
+def convert_core(prepared) -> nn.Module:
+    """The int8 core of an FX-prepared one (:func:`prepared_for_training`, or calibrated observers)."""
     from torch.ao.quantization.quantize_fx import convert_fx  # see _prepared
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -189,31 +228,31 @@ def int8_model(model: CenterSnap, cfg: Config, scenes=None, cache: bool = True,
                progress: bool = False) -> Int8CenterSnap:
     """``model`` (a trained :class:`CenterSnap`) as an :class:`Int8CenterSnap` on the CPU (notebook 08).
 
-    Calibrated on ``scenes`` (dicts with ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) metres; default
-    :func:`calibration_scenes`) at ``cfg.image_size``. With ``cache`` the int8 scales and weights are read from,
-    or written to, ``<data root>/cache/int8`` (keyed by :func:`weights_key`), so calibration runs once per
-    set of weights. Needs :func:`int8_available`.
+    The fine-tuned int8 weights of ``model`` (:func:`finetuned_file`) when they exist: then ``source`` of the
+    result is ``"finetuned"``. Otherwise (``source`` ``"calibrated"``) it is calibrated on ``scenes`` (dicts
+    with ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) metres; default :func:`calibration_scenes`) at
+    ``cfg.image_size``. With ``cache`` the calibrated int8 scales and weights are read from, or written to,
+    ``<data root>/cache/int8`` (keyed by :func:`weights_key`), so calibration runs once per set of weights.
+    Needs :func:`int8_available`.
     """
     if not int8_available():
         raise ValueError(f"int8 needs PyTorch's x86 int8 kernels ({ENGINE}), which this build lacks; use fp32")
     torch.backends.quantized.engine = ENGINE
     fast = inference_model(model, "cpu", bf16=False)
     h, w = cfg.image_size
-    example = Int8CenterSnap(fast, nn.Identity()).inputs(torch.zeros(1, 3, h, w), torch.ones(1, 1, h, w))
-    path = _cache_path(cfg, weights_key(model)) if cache else None
-    prepared = _prepared(fast, example)
+    example = example_inputs(fast, cfg)
+    key = weights_key(model)
+    tuned = finetuned_file(cfg, model, key)
+    if tuned is not None:
+        core = _load_core(fast, example, tuned, finetuned=True)
+        if core is not None:
+            return Int8CenterSnap(fast, core, source="finetuned")
+    path = _cache_path(cfg, key) if cache else None
     if path is not None and path.is_file():
-        with torch.no_grad():
-            prepared(*example)  # any range: the scales come from the file
-        core = _converted(prepared)
-        try:
-            with warnings.catch_warnings():  # the packed int8 weights are stored through the old TypedStorage
-                warnings.simplefilter("ignore", UserWarning)
-                core.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-            return Int8CenterSnap(fast, core.eval())
-        except (RuntimeError, EOFError, OSError, ValueError) as exc:
-            warnings.warn(f"int8 cache {path.name} unreadable ({type(exc).__name__}); calibrating again", stacklevel=2)
-            prepared = _prepared(fast, example)
+        core = _load_core(fast, example, path, finetuned=False)
+        if core is not None:
+            return Int8CenterSnap(fast, core)
+    prepared = _prepared(fast, example)
     wrapper = Int8CenterSnap(fast, prepared)
     for scene in (calibration_scenes(cfg, progress=progress) if scenes is None else scenes):
         rgb = torch.from_numpy(np.ascontiguousarray(scene["rgb"])).permute(2, 0, 1)[None].float() / 255.0
@@ -222,10 +261,64 @@ def int8_model(model: CenterSnap, cfg: Config, scenes=None, cache: bool = True,
             raise ValueError(f"calibration scene of {tuple(rgb.shape[-2:])} pixels, expected {(h, w)} (cfg.image_size)")
         with torch.no_grad():
             prepared(*wrapper.inputs(rgb, depth))
-    core = _converted(prepared).eval()
+    core = convert_core(prepared).eval()
     if path is not None:
         ensure_dir(path.parent)
         with atomic_write(path, "wb") as f, warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # as on loading
             torch.save(core.state_dict(), f)
     return Int8CenterSnap(fast, core)
+
+
+def _load_core(fast: CenterSnap, example: tuple, path: Path, finetuned: bool) -> nn.Module | None:
+    """The int8 core stored at ``path`` (a calibration cache file, or with ``finetuned`` a file of
+    ``train.int8.finetune``), or None with a warning when it cannot be read (the caller then calibrates)."""
+    prepared = _prepared(fast, example)
+    with torch.no_grad():
+        prepared(*example)  # any range: the scales come from the file
+    core = convert_core(prepared)
+    try:
+        with warnings.catch_warnings():  # the packed int8 weights are stored through the old TypedStorage
+            warnings.simplefilter("ignore", UserWarning)
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        if finetuned:
+            if not isinstance(state, dict) or state.get("version") != FINETUNE_VERSION:
+                raise ValueError(f"version {state.get('version') if isinstance(state, dict) else None}, "
+                                 f"expected {FINETUNE_VERSION}")
+            state = state["core"]
+        core.load_state_dict(state)
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, pickle.UnpicklingError) as exc:
+        what = "fine-tuned int8 weights" if finetuned else "int8 cache"
+        warnings.warn(f"{what} {path.name} unreadable ({type(exc).__name__}: {exc}); calibrating instead",
+                      stacklevel=3)
+        return None
+    return core.eval()
+
+
+# ---- fine-tuned int8 weights (made by ``train.int8``) ------------------------------------------------------
+def finetuned_name(cfg: Config, key: str) -> str:
+    """``int8_<preset>_<weights key>.pt``: the file name of the fine-tuned int8 weights of one float network."""
+    return f"int8_{cfg.name}_{key}.pt"
+
+
+def shipped_entry(cfg: Config, key: str) -> dict | None:
+    """The manifest entry of the shipped int8 weights of preset ``cfg`` for float weights ``key``, or None."""
+    for entry in weights.read_manifest()["files"]:
+        if entry.get("kind") == INT8_KIND and entry.get("preset") == cfg.name and entry.get("weights_key") == key:
+            return entry
+    return None
+
+
+def finetuned_file(cfg: Config, model: nn.Module, key: str | None = None) -> Path | None:
+    """The fine-tuned int8 weights of ``model`` (its :func:`weights_key`, or ``key``), or None.
+
+    The shipped file of ``data_small/weights`` (listed in ``MANIFEST.json``, sha256 checked) comes first, then
+    one you made with ``python -m csnap_lib.train.int8 finetune`` in ``<data root>/trained``. Either belongs to one set of float
+    weights only: the key in its name is their digest.
+    """
+    key = weights_key(model) if key is None else key
+    entry = shipped_entry(cfg, key)
+    if entry is not None:
+        return weights.verify_shipped(weights.shipped_weights_dir() / entry["file"], entry)
+    path = weights_dir() / finetuned_name(cfg, key)
+    return path if path.is_file() else None

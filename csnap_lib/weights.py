@@ -408,6 +408,8 @@ def ship(cfg: Config, folder=None, figures: dict | None = None, trained_by: dict
     folder = Path(folder or shipped_weights_dir())
     manifest = read_manifest(folder)
     entries = [e for e in manifest["files"] if e.get("preset") != cfg.name or e.get("kind") not in kinds]
+    if "net" in kinds:  # int8 weights fine-tuned from the old network belong to it alone
+        entries = [e for e in entries if e.get("preset") != cfg.name or e.get("kind") != "int8"]
     for kind in kinds:
         src = trained_path(cfg, kind)
         if not src.exists():

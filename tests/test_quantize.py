@@ -5,10 +5,11 @@ import pytest
 import torch
 from torch import nn
 
-from csnap_lib import geometry, inference, quantize
+from csnap_lib import geometry, inference, paths, quantize, weights
 from csnap_lib.config import preset
 from csnap_lib.models.autoencoder import build_autoencoder
 from csnap_lib.models.centersnap import CenterSnap
+from csnap_lib.train import int8
 
 CFG = preset("tiny")
 needs_int8 = pytest.mark.skipif(not quantize.int8_available(), reason="this PyTorch build has no x86 int8 kernels")
@@ -137,3 +138,77 @@ def test_predictor_runs_each_precision(tmp_data_root, monkeypatch):
     assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
     h, w = CFG.image_size
     assert isinstance(int8(scene["rgb"], scene["depth"], geometry.intrinsics(w, h)), list)
+
+
+# a small variant of the tiny preset (as in test_train_network): 8 training scenes, batches of 4
+SMALL = CFG.replace(data={"n_train": 8, "n_val": 4, "n_test": 4}, net={"batch_size": 4, "num_workers": 0})
+
+
+def test_finetune_arguments_are_checked():
+    with pytest.raises(ValueError, match="steps >= 1"):
+        int8.finetune(_model(), SMALL, steps=0)
+    with pytest.raises(ValueError, match="observe_steps <= steps"):
+        int8.finetune(_model(), SMALL, steps=2, observe_steps=3)
+
+
+@needs_int8
+def test_finetuned_weights_load_ship_and_are_picked_by_auto(data_root, tmp_path, monkeypatch):
+    shipped = tmp_path / "shipped"
+    monkeypatch.setattr(weights, "shipped_weights_dir", lambda: shipped)
+    monkeypatch.delenv(weights.CHOICE_ENV, raising=False)
+    stray = tmp_path / "stray.pt"
+    torch.save({"version": quantize.FINETUNE_VERSION, "weights_key": "0" * 16}, stray)
+    with pytest.raises(ValueError, match="no shipped network"):
+        int8.ship(SMALL, stray)
+    ae = build_autoencoder(SMALL.ae)
+    weights.save_autoencoder(weights.trained_path(SMALL, "ae"), ae, SMALL)
+    weights.save_network(weights.trained_path(SMALL, "net"), _model(seed=3), SMALL, {"epoch": [1], "time_s": [1.0]})
+    weights.ship(SMALL, folder=shipped)
+    model, other = weights.load(SMALL, "net")[0], _model(seed=4)  # the shipped (float16-rounded) network
+    key = quantize.weights_key(model)
+
+    path = int8.finetune(model, SMALL, steps=3, observe_steps=2, progress=False)
+    assert path.name == quantize.finetuned_name(SMALL, key) and path.parent == paths.weights_dir()
+    payload = torch.load(path, weights_only=True)
+    assert payload["weights_key"] == key and payload["version"] == quantize.FINETUNE_VERSION
+    assert len(payload["losses"]) == 3 and np.isfinite(payload["losses"]).all()
+    assert quantize.finetuned_file(SMALL, model) == path and quantize.finetuned_file(SMALL, other) is None
+
+    q = quantize.int8_model(model, SMALL, scenes=[], cache=False)  # no scenes: the scales come from the file
+    assert q.source == "finetuned"
+    assert quantize.int8_model(other, SMALL, scenes=_scenes(), cache=False).source == "calibrated"
+    scene = _scenes(1, seed=9)[0]
+    rgb = torch.from_numpy(scene["rgb"]).permute(2, 0, 1)[None].float() / 255
+    depth = torch.from_numpy(scene["depth"])[None, None]
+    with torch.no_grad():
+        out, ref = q(rgb, depth), q.float_model(rgb, depth)
+    assert {k: v.shape for k, v in out.items()} == {k: v.shape for k, v in ref.items()}
+    a, b = out["params"].flatten().double(), ref["params"].flatten().double()
+    assert float(torch.corrcoef(torch.stack([a, b]))[0, 1]) > 0.9  # three small steps: still the same network
+
+    monkeypatch.delenv(quantize.PRECISION_ENV, raising=False)
+    monkeypatch.setattr(quantize, "cpu_has_bf16", lambda: False)
+    assert inference.Predictor(model, ae, SMALL, device="cpu").precision == "fp32"  # int8 only when asked for
+    assert inference.Predictor(model, ae, SMALL, device="cpu", precision="int8").model.source == "finetuned"
+
+    torch.save({**payload, "weights_key": quantize.weights_key(other)}, stray)
+    with pytest.raises(ValueError, match="not the shipped network's"):
+        int8.ship(SMALL, stray)
+    entry = int8.ship(SMALL, path)
+    assert entry["weights_key"] == key and (shipped / entry["file"]).is_file()
+    assert [e["kind"] for e in weights.read_manifest(shipped)["files"]].count(quantize.INT8_KIND) == 1
+    path.unlink()  # the shipped copy is found now
+    assert quantize.finetuned_file(SMALL, model) == shipped / entry["file"]
+    weights.ship(SMALL, folder=shipped)  # a new network: the int8 entry goes
+    assert all(e["kind"] != quantize.INT8_KIND for e in weights.read_manifest(shipped)["files"])
+
+
+@needs_int8
+def test_a_damaged_finetuned_file_falls_back_to_calibration(tmp_data_root):
+    model = _model(seed=5)
+    bad = paths.weights_dir() / quantize.finetuned_name(CFG, quantize.weights_key(model))
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"not a torch file")
+    with pytest.warns(UserWarning, match="unreadable"):
+        q = quantize.int8_model(model, CFG, scenes=_scenes(), cache=False)
+    assert q.source == "calibrated"

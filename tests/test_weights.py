@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from csnap_lib import paths, weights
+from csnap_lib import paths, quantize, weights
 from csnap_lib.config import preset
 from csnap_lib.models.autoencoder import build_autoencoder
 from csnap_lib.models.centersnap import CenterSnap
@@ -127,10 +127,14 @@ def test_the_committed_weights_match_their_manifest():
     """The shipped course weights are in the repository, whole, and are what the course preset loads."""
     manifest = weights.read_manifest()
     course = [e for e in manifest["files"] if e["preset"] == "course"]
-    assert {e["kind"] for e in course} == {"ae", "net"}
+    assert sorted(e["kind"] for e in course) == ["ae", "int8", "net"]
     for entry in course:
         weights.verify_shipped(paths.shipped_weights_dir() / entry["file"], entry)
-        assert entry["fingerprint"] == weights.fingerprint(preset("course"), entry["kind"])
-    assert sum(e["size_bytes"] for e in manifest["files"]) <= 40e6
+        if entry["kind"] != "int8":
+            assert entry["fingerprint"] == weights.fingerprint(preset("course"), entry["kind"])
+    int8 = next(e for e in course if e["kind"] == "int8")  # fine-tuned from the shipped network, no other
+    assert int8["weights_key"] == quantize.weights_key(weights.load(preset("course"), "net")[0])
+    # the float network and auto-encoder in float16 (about 32 MB), the int8 network (about 14 MB)
+    assert sum(e["size_bytes"] for e in manifest["files"]) <= 48e6
     figures = manifest["test_figures"]["course"]
     assert set(figures["direct"]) == {"iou50", "5deg5cm", "10deg10cm"} and figures["chamfer_direct"] > 0

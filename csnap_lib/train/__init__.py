@@ -9,6 +9,7 @@ interruption continues from it.
 * ``train.autoencoder``: the shape auto-encoder and its shape codes (notebook ``04``);
 * ``train.network``: the CenterSnap network (notebook ``07``);
 * ``train.common``: the learning-rate schedule, the optimiser and when training may start;
+* ``train.int8``: the int8 weights fine-tuned for the int8 rounding (notebook ``08``; ``make int8-weights``);
 * ``train.cli``: the command line (``make weights``).
 
 The names notebooks use are importable from ``csnap_lib.train`` itself.
