@@ -313,8 +313,8 @@ def finetuned_file(cfg: Config, model: nn.Module, key: str | None = None) -> Pat
     """The fine-tuned int8 weights of ``model`` (its :func:`weights_key`, or ``key``), or None.
 
     The shipped file of ``data_small/weights`` (listed in ``MANIFEST.json``, sha256 checked) comes first, then
-    one you made with ``python -m csnap_lib.train.int8 finetune`` in ``<data root>/trained``. Either belongs to one set of float
-    weights only: the key in its name is their digest.
+    one you made with ``python -m csnap_lib.train.int8 finetune`` in ``<data root>/trained``. Either belongs
+    to one set of float weights only: the key in its name is their digest.
     """
     key = weights_key(model) if key is None else key
     entry = shipped_entry(cfg, key)
