@@ -144,24 +144,29 @@ class Int8CenterSnap(nn.Module):
         return self.float_model.output_dict(list(maps), rgb.shape[-2], rgb.shape[-1])
 
 
-def _qconfig_mapping():
-    """The x86 default (per-channel int8 weights, histogram-calibrated activations), without :data:`FLOAT_MODULES`."""
-    from torch.ao.quantization import get_default_qconfig_mapping  # only where int8 is asked for
-    mapping = get_default_qconfig_mapping(ENGINE)
+def _qconfig_mapping(qat: bool = False):
+    """The x86 default without :data:`FLOAT_MODULES`: per-channel int8 weights and histogram-calibrated
+    activations, or with ``qat`` the fake-quantizing version of the same (quantization-aware training)."""
+    from torch.ao.quantization import (  # only where int8 is asked for
+        get_default_qat_qconfig_mapping,
+        get_default_qconfig_mapping,
+    )
+    mapping = (get_default_qat_qconfig_mapping if qat else get_default_qconfig_mapping)(ENGINE)
     for name in FLOAT_MODULES:
         mapping = mapping.set_module_name(name, None)
     return mapping
 
 
-def _prepared(fast: CenterSnap, example: tuple):
-    """The FX-prepared core (observers inserted) of the folded model ``fast``."""
+def _prepared(fast: CenterSnap, example: tuple, qat: bool = False):
+    """The FX-prepared core (observers inserted; with ``qat`` fake quantization, in training mode) of the
+    folded model ``fast``."""
     # only where int8 is asked for: importing it warns that FX quantization moves to torchao (not installable
     # beside this torch build), and PyTorch's own FX quantization still works
-    from torch.ao.quantization.quantize_fx import prepare_fx
-    core = _without_identities(_Core(copy.deepcopy(fast)).eval())
+    from torch.ao.quantization.quantize_fx import prepare_fx, prepare_qat_fx
+    core = _without_identities(_Core(copy.deepcopy(fast)).train(qat))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return prepare_fx(core, _qconfig_mapping(), example)
+        return (prepare_qat_fx if qat else prepare_fx)(core, _qconfig_mapping(qat), example)
 
 
 def prepared_for_training(fast: CenterSnap, example: tuple):
@@ -171,15 +176,7 @@ def prepared_for_training(fast: CenterSnap, example: tuple):
     every forward pass rounds the weights (per channel) and activations (per tensor) as int8 would, and the
     gradients pass the rounding straight through. ``example`` is one ``(x, d)`` input of the core.
     """
-    from torch.ao.quantization import get_default_qat_qconfig_mapping  # see _prepared
-    from torch.ao.quantization.quantize_fx import prepare_qat_fx
-    mapping = get_default_qat_qconfig_mapping(ENGINE)
-    for name in FLOAT_MODULES:
-        mapping = mapping.set_module_name(name, None)
-    core = _without_identities(_Core(copy.deepcopy(fast)).train())
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return prepare_qat_fx(core, mapping, example)
+    return _prepared(fast, example, qat=True)
 
 
 def example_inputs(fast: CenterSnap, cfg: Config) -> tuple:

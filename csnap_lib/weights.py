@@ -434,7 +434,14 @@ def ship(cfg: Config, folder=None, figures: dict | None = None, trained_by: dict
     if figures:  # figures of other files never stay beside new ones
         test_figures[cfg.name] = figures
     manifest = {"about": "The course's shipped weights (see csnap_lib/weights.py); loading checks each sha256.",
-                "files": sorted(entries, key=lambda e: (e["preset"], e["kind"])), "test_figures": test_figures}
+                "files": entries, "test_figures": test_figures}
+    return write_manifest(manifest, folder)
+
+
+def write_manifest(manifest: dict, folder=None) -> dict:
+    """Write ``manifest`` as ``MANIFEST.json`` of the shipped folder (or of ``folder``), atomically, its files
+    sorted by preset and kind; returns it. ``ship`` and ``train.int8.ship`` write through it."""
+    manifest = {**manifest, "files": sorted(manifest["files"], key=lambda e: (e["preset"], e["kind"]))}
     with atomic_write(manifest_path(folder), "w") as f:
         json.dump(manifest, f, indent=2, sort_keys=True)
         f.write("\n")

@@ -11,7 +11,6 @@ calibrating. :func:`ship` puts it beside the shipped network, listed in ``MANIFE
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from pathlib import Path
@@ -141,10 +140,7 @@ def ship(cfg: Config, path, folder=None) -> dict:
                               "training_seconds": payload.get("seconds")}}
     manifest = weights.read_manifest(folder)
     kept = [e for e in manifest["files"] if not (e.get("kind") == quantize.INT8_KIND and e.get("preset") == cfg.name)]
-    manifest["files"] = sorted([*kept, entry], key=lambda e: (e["preset"], e["kind"]))
-    with atomic_write(weights.manifest_path(folder), "w") as f:
-        json.dump(manifest, f, indent=2, sort_keys=True)
-        f.write("\n")
+    weights.write_manifest({**manifest, "files": [*kept, entry]}, folder)
     return entry
 
 
