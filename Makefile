@@ -78,8 +78,10 @@ course: setup
 	    --execute --inplace --ExecutePreprocessor.timeout=7200 --ExecutePreprocessor.store_widget_state=True "$$nb" || exit 1; \
 	done
 
-# generate the course data and train your own auto-encoder and CenterSnap network into data_small/trained/
-# (the shipped weights in data_small/weights/ stay; CSNAP_WEIGHTS=trained makes the course use yours)
+# generate the course data and train your own auto-encoder and CenterSnap network into data_small/trained/: the
+# network's epochs, then its steps with BatchNorm folded (notebook 07); a network of yours from before those
+# steps existed is only fine-tuned (the shipped weights in data_small/weights/ stay; CSNAP_WEIGHTS=trained
+# makes the course use yours)
 weights: setup
 	$(RUN) $(PY) -m csnap_lib.train --preset course
 

@@ -52,13 +52,14 @@ PAPER_ROWS = {  # Table III rows 4-7 (NOCS Real-test, CAMERA-train then REAL-tra
 def row_config(cfg: Config, row: str, epochs: int) -> Config:
     """``cfg`` with the network changes of ``row`` (a key of :data:`ROWS`) and ``epochs`` of training.
 
-    Early stopping is off (``patience = epochs``), so every row gets the same number of steps.
+    Early stopping is off (``patience = epochs``) and there is no folded fine-tuning (``finetune_steps = 0``),
+    so every row gets the same number of steps, as when the shipped table was measured.
     """
     if row not in ROWS:
         raise ValueError(f"row must be one of {list(ROWS)}, got {row!r}")
     if int(epochs) < 1:
         raise ValueError(f"epochs must be at least 1, got {epochs!r}")
-    return cfg.replace(net={"epochs": int(epochs), "patience": int(epochs), **ROWS[row][2]})
+    return cfg.replace(net={"epochs": int(epochs), "patience": int(epochs), "finetune_steps": 0, **ROWS[row][2]})
 
 
 def run_row(cfg: Config, row: str, epochs: int, progress: bool = True, max_steps: int | None = None,

@@ -37,7 +37,7 @@ At another image size they scale with the image area (``targets.min_pixels_at``)
 """
 
 
-FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd"},
+FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd", "finetune_steps": 0, "finetune_lr": 5e-5},
                        "data": {"camera_distance_m": [0.55, 1.3], "camera_elevation_deg": [25.0, 65.0]}}
 """Fields added after weights were shipped, with the value that means "as before".
 
@@ -184,6 +184,10 @@ class NetConfig:
     seed: int = 0
     inputs: str = "rgbd"  # what the backbone reads: "rgbd" (the paper's network), "rgb" or "depth" (the input
     # rows of the paper's Table III ablation; csnap_lib.ablation, notebook 07)
+    finetune_steps: int = 600  # after the epochs: optimiser steps with every BatchNorm folded into its
+    # convolution (train.network.finetune_folded, notebook 07): the network then trains as it will run
+    # (docs/experiments.md#folded-finetune); 0: none
+    finetune_lr: float = 5e-5  # peak learning rate of those steps (cosine schedule)
 
     def __post_init__(self):
         # models.centersnap.CenterSnap builds its heads at stride 8 and refuses another output_stride
@@ -194,6 +198,9 @@ class NetConfig:
         if self.inputs not in ("rgbd", "rgb", "depth"):  # models.backbone.INPUTS
             raise ValueError(f"NetConfig.inputs must be 'rgbd', 'rgb' or 'depth' (the images the backbone reads), "
                              f"got {self.inputs!r}")
+        if not isinstance(self.finetune_steps, int) or self.finetune_steps < 0 or not self.finetune_lr > 0:
+            raise ValueError(f"NetConfig.finetune_steps must be an integer >= 0 and finetune_lr > 0 (the folded "
+                             f"fine-tuning of train.network), got {self.finetune_steps!r} and {self.finetune_lr!r}")
         # targets.heatmap_targets knows these two heatmap rules only
         if self.heatmap_mode not in ("scale", "mask_cov"):
             raise ValueError(f"NetConfig.heatmap_mode must be 'scale' or 'mask_cov' (the two rules of "
@@ -283,7 +290,7 @@ def _tiny() -> Config:
         shapes=ShapeConfig(n_train=8, n_val=2, n_test=3),
         data=DataConfig(n_train=48, n_val=8, n_test=8),
         ae=AEConfig(steps=50, batch_size=16, n_in_points=256, n_out_points=512),
-        net=NetConfig(batch_size=4, epochs=2, warmup_steps=5, num_workers=0, patience=2),
+        net=NetConfig(batch_size=4, epochs=2, warmup_steps=5, num_workers=0, patience=2, finetune_steps=0),
     )
 
 

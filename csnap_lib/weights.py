@@ -403,10 +403,12 @@ def ship(cfg: Config, folder=None, figures: dict | None = None, trained_by: dict
     Replaces the preset's entries in ``MANIFEST.json`` (other presets' entries stay) and writes the
     network's training history beside it as ``<network file stem>.history.json``. ``figures`` (the
     headline test figures) and ``trained_by`` (overrides of the recorded provenance) go into the entries.
-    ``kinds`` ships only some of the models (the others' entries stay). Returns the manifest.
+    ``kinds`` ships only some of the models (the others' entries stay). A file that ships unchanged (same
+    sha256) keeps its entry, so its recorded provenance stays. Returns the manifest.
     """
     folder = Path(folder or shipped_weights_dir())
     manifest = read_manifest(folder)
+    previous = {(e.get("preset"), e.get("kind")): e for e in manifest["files"]}
     entries = [e for e in manifest["files"] if e.get("preset") != cfg.name or e.get("kind") not in kinds]
     if "net" in kinds:  # int8 weights fine-tuned from the old network belong to it alone
         entries = [e for e in entries if e.get("preset") != cfg.name or e.get("kind") != "int8"]
@@ -417,12 +419,18 @@ def ship(cfg: Config, folder=None, figures: dict | None = None, trained_by: dict
         payload = load_checkpoint(src)
         payload["model"] = half_state(payload["model"])
         dst = save_checkpoint(folder / file_name(cfg, kind), payload)
+        same = previous.get((cfg.name, kind))
+        if same is not None and same.get("sha256") == sha256_file(dst) and kind not in (trained_by or {}):
+            entries.append(same)
+            continue
         prov = {**(payload.get("provenance") or {}), **(trained_by or {}).get(kind, {})}
         if kind == "ae":
             seconds = float(payload.get("seconds", 0.0))
         else:
             hist = payload.get("history") or {}
             seconds = float(hist["time_s"][-1]) if hist.get("time_s") else None
+            if seconds is not None and "finetune" in hist:  # the folded fine-tuning's minutes too
+                seconds += float(hist["finetune"].get("time_s", 0.0))
             with atomic_write(folder / (dst.stem + ".history.json"), "w") as f:
                 json.dump(hist, f)
                 f.write("\n")

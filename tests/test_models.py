@@ -171,3 +171,29 @@ def test_flop_count_matches_the_order_of_a_resnet18(model):
     flops = centersnap.count_flops(model, 240, 320)
     # ResNet18 costs 1.8 GMAC at 224x224; our padded 320x256 input has 1.63x the pixels, minus its stem
     assert 5.0e9 < flops < 8.0e9
+
+
+def test_unfold_batchnorm_writes_a_trained_folded_copy_back_into_the_training_model():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    model = centersnap.build_model(cfg, "cpu")
+    for m in model.modules():  # BatchNorm layers with statistics of their own
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_()
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_()
+    folded = centersnap.fold_batchnorm(model)
+    with torch.no_grad():  # as if trained further
+        for p in folded.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    back = centersnap.unfold_batchnorm(centersnap.build_model(cfg, "cpu"), folded).eval()
+    x, d = torch.rand(2, 3, 120, 160), torch.rand(2, 1, 120, 160) + 0.5
+    with torch.no_grad():
+        want, got, before = folded(x, d), back(x, d), model.eval()(x, d)
+    assert all(torch.allclose(want[k], got[k], rtol=1e-5, atol=1e-4) for k in want)
+    assert not torch.allclose(want["params"], before["params"], atol=1e-3)  # the perturbation shows
+    again = centersnap.fold_batchnorm(back).state_dict()
+    assert all(torch.allclose(v, again[k], atol=1e-7) for k, v in folded.state_dict().items())
+    with pytest.raises(ValueError, match="not a folded convolution"):
+        centersnap.unfold_batchnorm(centersnap.build_model(cfg, "cpu"), centersnap.build_model(cfg, "cpu"))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from csnap_lib import facing, train, weights
+from csnap_lib import dataset, facing, train, weights
 from csnap_lib.config import preset
 
 # a small variant of the tiny preset: 8 training scenes, 4 validation scenes
@@ -173,3 +173,77 @@ def test_the_step_log_and_its_live_panels(data_root, tmp_path):
     grey = axes[0].lines[0]
     assert list(grey.get_xdata()) == [25, 50, 100, 3000] and axes[0].get_xscale() == "log"
     assert list(axes[0].lines[1].get_xdata()) == log["step"]
+
+
+def test_the_folded_fine_tuning_trains_the_folded_function_and_ends_in_a_plain_weights_file(data_root, tmp_path):
+    """finetune_steps > 0: after the epochs, steps with BatchNorm folded; the file loads as a usual network
+    whose BatchNorm layers are identity maps, and its outputs are the folded copy's."""
+    from csnap_lib.models.centersnap import fold_batchnorm
+
+    plain, _ = train.train_network(SMALL.replace(net={"epochs": 1}), checkpoint_path=tmp_path / "p.ck",
+                                   weights_path=tmp_path / "p.pt", progress=False)
+    cfg = SMALL.replace(net={"epochs": 1, "finetune_steps": 5, "finetune_lr": 1e-3})
+    tuned, hist = train.train_network(cfg, checkpoint_path=tmp_path / "f.ck", weights_path=tmp_path / "f.pt",
+                                      progress=False)
+    ft = hist["finetune"]
+    assert ft["steps"]["step"] == [5] and np.isfinite(ft["steps"]["total"]).all()
+    assert {"val_total", "val_rot_deg"} <= set(ft["val"]) and ft["val_before"]["val_total"] > 0
+    assert not any(p.exists() for p in (tmp_path / "f.ck", tmp_path / "f.finetune.ck"))
+    loaded, payload = weights.load_network(tmp_path / "f.pt", cfg)
+    bns = [m for m in loaded.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and all(torch.all(m.running_var == 1) and torch.all(m.running_mean == 0) for m in bns)
+    a, b = plain.state_dict(), loaded.state_dict()
+    conv = "backbone.layer1.0.conv1.0.weight"
+    assert not torch.allclose(a[conv], b[conv])  # the fine-tuning moved the weights
+    x, d = torch.rand(1, 3, 120, 160), torch.rand(1, 1, 120, 160) + 0.5
+    with torch.no_grad():
+        out, folded_out = loaded(x, d), fold_batchnorm(loaded)(x, d)
+    assert all(torch.allclose(out[k], folded_out[k], atol=1e-5) for k in out)
+    assert payload["history"]["finetune"]["time_s"] > 0
+
+
+def test_an_interrupted_fine_tuning_goes_on_from_its_checkpoint(data_root, tmp_path, monkeypatch):
+    """Stopped in its second pass over the scenes, the fine-tuning resumes there and ends as an unbroken run."""
+    scenes = len(list(dataset.ensure_split(SMALL, "train", progress=False).glob("scene_*.npz")))
+    per_pass = scenes // SMALL.net.batch_size
+    cfg = SMALL.replace(net={"epochs": 1, "finetune_steps": per_pass + 3, "finetune_lr": 1e-4})
+    monkeypatch.setattr(train.network, "FINETUNE_SAVE_EVERY", 1)
+    full, hist_full = train.train_network(cfg, checkpoint_path=tmp_path / "a.ck", weights_path=tmp_path / "a.pt",
+                                          progress=False)
+    real, folded_steps = train.network.network_train_step, []
+
+    def stop_in_the_second_pass(model, *args):
+        if not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()):  # the folded copy
+            if len(folded_steps) == per_pass + 1:
+                raise KeyboardInterrupt
+            folded_steps.append(1)
+        return real(model, *args)
+
+    monkeypatch.setattr(train.network, "network_train_step", stop_in_the_second_pass)
+    with pytest.raises(KeyboardInterrupt):
+        train.train_network(cfg, checkpoint_path=tmp_path / "b.ck", weights_path=tmp_path / "b.pt", progress=False)
+    assert weights.load_checkpoint(tmp_path / "b.finetune.ck")["step"] == per_pass + 1
+    monkeypatch.setattr(train.network, "network_train_step", real)
+    resumed, hist = train.train_network(cfg, checkpoint_path=tmp_path / "b.ck", weights_path=tmp_path / "b.pt",
+                                        progress=False)
+    assert hist["finetune"]["steps"]["step"] == hist_full["finetune"]["steps"]["step"]
+    assert np.allclose(hist["finetune"]["steps"]["total"], hist_full["finetune"]["steps"]["total"], rtol=1e-5)
+    a, b = full.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_network_trained_without_the_fine_tuning_is_fine_tuned_not_retrained(data_root, monkeypatch):
+    """train_or_load finds the same recipe's weights without fine-tuning and runs the folded steps alone."""
+    monkeypatch.setenv(weights.CHOICE_ENV, "trained")
+    base_cfg = SMALL.replace(net={"epochs": 1, "seed": 7})
+    train.train_or_load(base_cfg, "net", allow_training=True, progress=False)
+    cfg = base_cfg.replace(net={"finetune_steps": 3})
+    assert weights.fingerprint(cfg, "net") != weights.fingerprint(base_cfg, "net")
+    epochs = []
+    monkeypatch.setattr(train.network, "_train_epoch", lambda *a, **k: epochs.append(1))  # no epoch may run
+    model = train.train_or_load(cfg, "net", allow_training=True, progress=False)
+    assert not epochs and model.weights_file == weights.trained_path(cfg, "net")
+    payload = weights.load_checkpoint(weights.trained_path(cfg, "net"))
+    ft = payload["history"]["finetune"]
+    assert ft["from"]["file"] == weights.trained_path(base_cfg, "net").name and ft["steps"]["step"] == [3]
+    assert payload["history"]["epoch"] == [1]  # the base network's own history stays

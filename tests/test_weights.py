@@ -49,6 +49,24 @@ def test_find_prefers_shipped_and_trained_on_request(trained_tiny, monkeypatch):
         weights.find(TINY, "net")
 
 
+def test_shipping_an_unchanged_file_keeps_its_entry_and_a_new_one_replaces_it(trained_tiny):
+    """Shipping twice (as `make ship-weights` does) keeps the provenance recorded the first time."""
+    _, net, shipped = trained_tiny
+    weights.ship(TINY, folder=shipped, trained_by={"ae": {"command": "make weights"}})
+    again = weights.ship(TINY, folder=shipped, figures={"direct": {"iou50": 2.0}})
+    ae_entry = next(e for e in again["files"] if e["kind"] == "ae")
+    assert ae_entry["trained_with"]["command"] == "make weights" and again["test_figures"]["tiny"]["direct"]["iou50"] == 2.0
+    with torch.no_grad():
+        next(net.parameters()).add_(1.0)  # a new network
+    weights.save_network(weights.trained_path(TINY, "net"), net, TINY, {"epoch": [1], "time_s": [3.0],
+                                                                        "finetune": {"time_s": 2.0}})
+    new = weights.ship(TINY, folder=shipped)
+    net_entry = next(e for e in new["files"] if e["kind"] == "net")
+    assert net_entry["sha256"] == weights.sha256_file(shipped / net_entry["file"])
+    assert net_entry["trained_with"]["training_seconds"] == 5.0  # the epochs and the folded steps
+    assert next(e for e in new["files"] if e["kind"] == "ae")["trained_with"]["command"] == "make weights"
+
+
 def test_shipped_files_are_half_precision_and_give_the_same_outputs(trained_tiny):
     ae, net, shipped = trained_tiny
     weights.ship(TINY, folder=shipped)

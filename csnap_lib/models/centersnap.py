@@ -184,7 +184,8 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
 
     In eval mode a BatchNorm is an affine map per channel, ``y = g (x - mu) / sqrt(var + eps) + b``, so it can
     be merged into the preceding convolution's weights and bias: one pass over memory fewer per layer. The
-    copy gives the same outputs as ``model.eval()`` up to rounding; it cannot be trained (notebook 05).
+    copy gives the same outputs as ``model.eval()`` up to rounding (notebook 05). It has no batch statistics,
+    so training it trains the function inference runs (``train.network.finetune_folded``, notebook 07).
     """
     folded = copy.deepcopy(model).eval()
     for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
@@ -203,6 +204,48 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
                 new = new.to(memory_format=torch.channels_last)
             seq[i], seq[i + 1] = new, nn.Identity()
     return folded
+
+
+def _conv_bn_pairs(model: nn.Module):
+    """``(conv_name, bn_name, conv, bn)`` of every ``Conv2d -> BatchNorm2d`` pair in ``model``'s ``Sequential`` s:
+    the pairs :func:`fold_batchnorm` merges."""
+    for seq_name, seq in model.named_modules():
+        if not isinstance(seq, nn.Sequential):
+            continue
+        prefix = f"{seq_name}." if seq_name else ""
+        for i in range(len(seq) - 1):
+            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                yield f"{prefix}{i}", f"{prefix}{i + 1}", seq[i], seq[i + 1]
+
+
+def unfold_batchnorm(model: nn.Module, folded: nn.Module) -> nn.Module:
+    """Write the weights of ``folded`` (a copy of ``model`` by :func:`fold_batchnorm`, trained further) back into
+    ``model`` in place; returns ``model``.
+
+    Each BatchNorm becomes an identity map that carries the folded bias: running mean 0, running variance 1,
+    weight ``sqrt(1 + eps)``. In eval mode ``model`` then computes what ``folded`` computes, and folding it
+    again gives ``folded``'s weights. Why: the folded fine-tuning of ``train.network`` (notebook 07) ends
+    in the usual weights file.
+    """
+    src = dict(folded.named_modules())
+    paired = set()
+    with torch.no_grad():
+        for conv_name, bn_name, conv, bn in _conv_bn_pairs(model):
+            new = src.get(conv_name)
+            if not isinstance(new, nn.Conv2d) or new.bias is None or new.weight.shape != conv.weight.shape:
+                raise ValueError(f"unfold_batchnorm: {conv_name} of the folded copy is not a folded convolution")
+            conv.weight.copy_(new.weight)
+            if conv.bias is not None:
+                conv.bias.zero_()
+            bn.bias.copy_(new.bias)
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0)
+            bn.weight.copy_(torch.sqrt(bn.running_var + bn.eps))
+            paired.update((conv_name, bn_name))
+        for name, p in model.named_parameters():  # the layers without BatchNorm (the heads' predictors)
+            if name.rsplit(".", 1)[0] not in paired:
+                p.copy_(folded.get_parameter(name))
+    return model
 
 
 def inference_model(model: nn.Module, device=None, bf16: bool | None = None) -> nn.Module:

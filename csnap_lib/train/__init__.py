@@ -7,7 +7,7 @@ optimizer state, step and random state) is written atomically every few steps; a
 interruption continues from it.
 
 * ``train.autoencoder``: the shape auto-encoder and its shape codes (notebook ``04``);
-* ``train.network``: the CenterSnap network (notebook ``07``);
+* ``train.network``: the CenterSnap network, its epochs and then its steps with BatchNorm folded (notebook ``07``);
 * ``train.common``: the learning-rate schedule, the optimiser and when training may start;
 * ``train.int8``: the int8 weights fine-tuned for the int8 rounding (notebook ``08``; ``make int8-weights``);
 * ``train.cli``: the command line (``make weights``).
@@ -28,11 +28,15 @@ from .autoencoder import (
 )
 from .common import QUICK_PRESETS, check_training_allowed, cosine_lr, make_adam
 from .network import (
+    FINETUNE_SAVE_EVERY,
     LOG_EVERY,
     NetSamples,
     collate_net,
     color_jitter,
     distributed_context,
+    finetune_checkpoint_path,
+    finetune_folded,
+    finetune_network,
     make_loader,
     network_train_step,
     quick_pose_figures,
@@ -48,6 +52,10 @@ __all__ = [
     "color_jitter",
     "cosine_lr",
     "distributed_context",
+    "finetune_checkpoint_path",
+    "finetune_folded",
+    "finetune_network",
+    "FINETUNE_SAVE_EVERY",
     "latent_codes",
     "latent_codes_path",
     "LOG_EVERY",

@@ -26,7 +26,14 @@ from ..dataset import SceneDataset
 from ..facing import angles_from_logits
 from ..layout import ROTATION, SCALE, TRANSLATION
 from ..losses import centersnap_loss
-from ..models.centersnap import autocast_context, build_model, default_device
+from ..models.centersnap import (
+    autocast_context,
+    build_model,
+    default_device,
+    fold_batchnorm,
+    prepare_model,
+    unfold_batchnorm,
+)
 from ..paths import split_dir
 from ..weights import (
     NET_SECTIONS,
@@ -313,7 +320,12 @@ def train_network(cfg: Config, *, epochs: int | None = None, max_steps: int | No
         epochs_this_call += 1
         if stop_after_epochs is not None and epochs_this_call >= stop_after_epochs and state["epoch"] < epochs:
             return model, history
-    if rank == 0:
+    if rank == 0:  # under torchrun the folded fine-tuning runs on rank 0 alone (its shard of the scenes)
+        if best_path.exists():
+            model.load_state_dict(load_checkpoint(best_path)["model"])
+        if cfg.net.finetune_steps:
+            finetune_folded(model, cfg, train_set, device, finetune_checkpoint_path(checkpoint_path), history,
+                            progress=progress, val_loader=val_loader)
         _finish(model, cfg, history, best_path, weights_path, checkpoint_path)
     if world > 1:
         torch.distributed.barrier()
@@ -419,20 +431,125 @@ def _epoch_line(state: dict, history: dict, val: dict) -> str:
 
 
 def _finish(model, cfg: Config, history: dict, best_path: Path, weights_path: Path, checkpoint_path: Path) -> None:
-    """Load the best epoch's weights into ``model``, write them to ``weights_path`` and remove the run's files."""
-    if best_path.exists():
-        best = load_checkpoint(best_path)
-        model.load_state_dict(best["model"])
+    """Write ``model`` (the best epoch, fine-tuned) to ``weights_path`` and remove the run's files."""
     save_network(weights_path, model, cfg, history)
-    best_path.unlink(missing_ok=True)
-    checkpoint_path.unlink(missing_ok=True)
+    for path in (best_path, checkpoint_path, finetune_checkpoint_path(checkpoint_path)):
+        path.unlink(missing_ok=True)
+
+
+FINETUNE_SAVE_EVERY = 50  # steps between the checkpoints of the folded fine-tuning
+
+
+def finetune_checkpoint_path(checkpoint_path) -> Path:
+    """Where the folded fine-tuning of a run with checkpoint ``checkpoint_path`` keeps its own checkpoint."""
+    checkpoint_path = Path(checkpoint_path)
+    return checkpoint_path.with_name(checkpoint_path.stem + ".finetune" + checkpoint_path.suffix)
+
+
+def finetune_folded(model, cfg: Config, train_set, device, checkpoint_path, history: dict, progress: bool = True,
+                    val_loader=None):
+    """Train ``model`` ``cfg.net.finetune_steps`` more steps with every BatchNorm folded; returns ``model``.
+
+    A BatchNorm normalises a training batch by the batch's own statistics but an inference input by the
+    running ones. The folded copy (``centersnap.fold_batchnorm``) has no statistics: it trains the function
+    that inference runs (notebook 07; ``docs/experiments.md#folded-finetune``). The steps use the training
+    loss, Adam at ``cfg.net.finetune_lr`` with a cosine schedule, and ``train_set``'s passes, numbered on
+    from the epochs. A checkpoint every :data:`FINETUNE_SAVE_EVERY` steps lets an interrupted run go on.
+    The result goes back into ``model`` (``centersnap.unfold_batchnorm``). ``history["finetune"]`` gets the
+    step log, the time and, with ``val_loader``, the validation figures before and after.
+    """
+    steps, batch_size = int(cfg.net.finetune_steps), cfg.net.batch_size
+    folded = prepare_model(fold_batchnorm(model), device)
+    opt = make_adam(folded.parameters(), cfg.net.finetune_lr)
+    per_pass, first_pass = train_set.per_rank // batch_size, len(history.get("epoch", []))
+    if per_pass == 0:
+        raise ValueError(f"{train_set.per_rank} training scenes are fewer than one batch of {batch_size}")
+    checkpoint_path = Path(checkpoint_path)
+    ft, step, window = _resume_finetune(checkpoint_path, folded, opt, cfg)
+    if step == 0 and val_loader is not None:
+        ft["val_before"] = validate(model, val_loader, cfg, device)
+    bar = tqdm(total=steps, initial=step, desc="folded fine-tuning", unit="step", disable=not progress, leave=False)
+    t0 = time.perf_counter()
+    while step < steps:
+        done_passes, skip = divmod(step, per_pass)
+        train_set.set_epoch(first_pass + done_passes)
+        train_set.order = train_set.order[skip * batch_size:]  # a resumed pass goes on where it stopped
+        folded.train()
+        for batch in make_loader(train_set, cfg, True, device):
+            lr = cosine_lr(step, steps, cfg.net.finetune_lr, warmup=min(20, steps // 10))
+            total, parts = network_train_step(folded, opt, to_device(batch, device), cfg, device, lr)
+            step += 1
+            for name, v in {"total": total.detach(), **parts}.items():
+                window[name] = window.get(name, 0.0) + float(v)
+            if step % LOG_EVERY == 0 or step == steps:
+                _append_step_log(ft, step, window)
+                window = {}
+            bar.update()
+            if step % FINETUNE_SAVE_EVERY == 0 or step == steps:
+                ft["time_s"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                save_checkpoint(checkpoint_path, {
+                    "model": {k: v.detach().cpu() for k, v in folded.state_dict().items()},
+                    "optimizer": opt.state_dict(), "log": ft, "window": window, "step": step, "rng": _rng_state(),
+                    "fingerprint": cfg.fingerprint(*NET_SECTIONS)})
+            if step >= steps:
+                break
+    bar.close()
+    unfold_batchnorm(model, folded)
+    if val_loader is not None:
+        ft["val"] = validate(model, val_loader, cfg, device)
+        if progress and "val_before" in ft:
+            print(f"folded fine-tuning, {steps} steps: val {ft['val_before']['val_total']:.3f} -> "
+                  f"{ft['val']['val_total']:.3f}  rot {ft['val']['val_rot_deg']:.1f} deg  "
+                  f"trans {ft['val']['val_trans_cm']:.1f} cm  ({ft['time_s']:.0f} s)", flush=True)
+    history["finetune"] = ft
+    return model
+
+
+def _resume_finetune(checkpoint_path: Path, folded, opt, cfg: Config) -> tuple[dict, int, dict]:
+    """``(log, step, window)`` of the folded fine-tuning (``window``: the loss sums since the log's last entry):
+    from its checkpoint (``folded`` and ``opt`` restored), else new."""
+    if not checkpoint_path.exists():
+        return {"steps": {"step": []}, "time_s": 0.0, "lr": cfg.net.finetune_lr}, 0, {}
+    ck = weights.require_keys(load_checkpoint(checkpoint_path), ("model", "optimizer", "log", "window", "step", "rng"),
+                              checkpoint_path, "folded fine-tuning checkpoint")
+    if ck.get("fingerprint") != cfg.fingerprint(*NET_SECTIONS):
+        raise ValueError(f"{checkpoint_path} belongs to another configuration; delete it to start afresh")
+    load_state_checked(folded, ck["model"], source=str(checkpoint_path))
+    opt.load_state_dict(ck["optimizer"])
+    torch.set_rng_state(ck["rng"]["torch"])
+    return ck["log"], int(ck["step"]), ck["window"]
+
+
+def finetune_network(cfg: Config, base_path, *, weights_path=None, checkpoint_path=None, progress: bool = True,
+                     device=None):
+    """``cfg``'s network made from one trained without the folded steps (``base_path``, the weights of
+    ``cfg`` with ``finetune_steps = 0``) by :func:`finetune_folded` alone; returns ``(model, history)``.
+
+    Why: a network trained before the fine-tuning joined the recipe needs its minutes, not a new training.
+    """
+    device = torch.device(device) if device is not None else default_device()
+    checkpoint_path = Path(checkpoint_path or weights.checkpoint_path(cfg, "net"))
+    weights_path = Path(weights_path or weights.trained_path(cfg, "net"))
+    model, payload = load_network(base_path, cfg.replace(net={"finetune_steps": 0}), device)
+    history = dict(payload.get("history") or {})
+    train_set, val_set = _training_data(cfg, 0, 1, progress, None)
+    torch.manual_seed(cfg.net.seed)
+    finetune_folded(model, cfg, train_set, device, finetune_checkpoint_path(checkpoint_path), history,
+                    progress=progress, val_loader=make_loader(val_set, cfg, False, device))
+    history["finetune"]["from"] = {"file": Path(base_path).name, "provenance": payload.get("provenance")}
+    save_network(weights_path, model, cfg, history)
+    finetune_checkpoint_path(checkpoint_path).unlink(missing_ok=True)
+    return model.eval(), history
 
 
 def train_or_load_network(cfg: Config, force: bool = False, progress: bool = True,
                           allow_training: bool | None = None, **kwargs):
     """The trained CenterSnap network of preset ``cfg``: cached weights when they match, else train (notebook 07).
 
-    ``allow_training``: see ``common.check_training_allowed``; ``kwargs`` go to :func:`train_network`.
+    A network of the same recipe without the folded fine-tuning (``cfg.net.finetune_steps = 0``) is only
+    fine-tuned (:func:`finetune_network`). ``allow_training``: see ``common.check_training_allowed``;
+    ``kwargs`` go to :func:`train_network`.
     """
     check_training_allowed(cfg, "net", force, allow_training)
     found = None if force else weights.find(cfg, "net")
@@ -443,6 +560,13 @@ def train_or_load_network(cfg: Config, force: bool = False, progress: bool = Tru
     path = weights.trained_path(cfg, "net")
     if force:
         path.unlink(missing_ok=True)
+    base = None if force or not cfg.net.finetune_steps else weights.find(cfg.replace(net={"finetune_steps": 0}), "net")
+    if base is not None:  # trained before the folded fine-tuning: fine-tune it rather than train anew
+        if progress:
+            print(f"fine-tuning {base[1]} {base[0].name} with its BatchNorm folded ({cfg.net.finetune_steps} steps)")
+        model = finetune_network(cfg, base[0], progress=progress)[0]
+        model.weights_file, model.weights_source = path, "trained"
+        return model
     model = train_network(cfg, progress=progress, **kwargs)[0]
     model.weights_file, model.weights_source = path, "trained"
     return model
