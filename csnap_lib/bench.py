@@ -96,13 +96,13 @@ def _inference_variants(model, cfg, device, auto: str) -> dict:
 def bench_network(repeat: int = 30) -> dict:
     """The CenterSnap forward pass (batch 1, eval) and the reconstruction of 6 objects from its maps.
 
-    ``network_ms_WxH``: median forward time of the inference set-up that ``inference.predict`` uses
-    (``network_precision``, :func:`quantize.choose_precision`): BatchNorm folded, ``channels_last``, with bf16
-    weights where the CPU has native bf16, fp32 otherwise; CUDA when present. ``network_ms_WxH_int8`` the int8
-    path (``quantize.int8_model``, calibrated on random images: its speed, not its accuracy) and
-    ``network_ms_WxH_fp32`` the fp32 one where it is not the default; ``network_ms_WxH_unfolded`` the training
-    model (BatchNorm kept,
-    fp32 weights) under autocast; ``..._min`` the fastest call (on
+    ``network_ms_WxH``: median forward time of the inference set-up that ``inference.predict`` uses for the
+    shipped network (``network_precision``, :func:`quantize.choose_precision`): BatchNorm folded,
+    ``channels_last``, with bf16 weights where the CPU has native bf16, else int8 (the shipped network has
+    int8 weights), else fp32; CUDA when present. The int8 path (``quantize.int8_model``) is calibrated here on
+    random images: its speed, not its accuracy. ``network_ms_WxH_<precision>`` times the other paths;
+    ``network_ms_WxH_unfolded`` the training model (BatchNorm kept, fp32 weights) under autocast;
+    ``..._min`` the fastest call (on
     a CPU shared with other work the median includes waits for the second core). ``reconstruction_ms``:
     ``inference.Predictor.decode`` (its defaults) on the maps of a 640x480 image with 6 objects: peak
     extraction, reading 6 vectors, the rotation read up first, the centre on the sub-cell peak's ray, the facing
@@ -114,7 +114,7 @@ def bench_network(repeat: int = 30) -> dict:
     device = centersnap.default_device()
     cfg = preset("course")
     model = centersnap.build_model(cfg, device).eval()
-    auto = quantize.choose_precision("auto", device)
+    auto = quantize.choose_precision("auto", device, int8_ready=quantize.shipped_int8_ready(cfg))
     variants = _inference_variants(model, cfg, device, auto)
     figures = {"network_params": centersnap.count_parameters(model), "network_device": device.type,
                "network_precision": auto,
@@ -338,7 +338,8 @@ def main(argv=None, prog: str = "python -m csnap_lib.bench") -> dict:
     device = default_device()
     figures: dict = {"torch_threads": args.threads, "cpu_model": cpu["model"], "cpu_amx_bf16": cpu["amx_bf16"],
                      "cpu_avx512_bf16": cpu["avx512_bf16"], "cpu_cores": cpu["cores"], "device": device.type,
-                     "precision": quantize.choose_precision("auto", device)}
+                     "precision": quantize.choose_precision(
+                         "auto", device, int8_ready=quantize.shipped_int8_ready(preset("course")))}
     print(f"CPU {cpu['model']} ({cpu['cores']} cores; AMX-BF16 {'yes' if cpu['amx_bf16'] else 'no'}, "
           f"AVX512-BF16 {'yes' if cpu['avx512_bf16'] else 'no'}), {args.threads} torch threads, "
           f"device {device.type}, precision {figures['precision']}", flush=True)

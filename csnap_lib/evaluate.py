@@ -533,7 +533,8 @@ def main(argv=None, prog: str = "python -m csnap_lib.evaluate") -> dict:
     parser.add_argument("--workers", type=positive_int, default=None,
                         help="processes sharing the scenes (default: the CPU's cores, at most 2)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
-                        help="the network's arithmetic: auto (bf16 with native bf16, else fp32), fp32, bf16 or int8 "
+                        help="the network's arithmetic: auto (bf16 with native bf16, else int8 where the network has "
+                             "fine-tuned int8 weights, else fp32), fp32, bf16 or int8 "
                              "(default auto; see csnap_lib.quantize)")
     parser.add_argument("--score", default="heatmap_class", choices=SCORE_MODES,
                         help="how detections are ranked: heatmap_class (the peak times the class probability, "

@@ -38,7 +38,7 @@ from .config import preset
 from .facing import FACING_MODES, angles_from_logits, turn_rotations
 from .layout import LATENT, PARAM_DIM, ROTATION, SCALE, TRANSLATION
 from .models.centersnap import autocast_context, default_device, inference_model
-from .quantize import choose_precision, int8_model
+from .quantize import choose_precision, finetuned_file, int8_model
 from .rgbd_input import DEPTH_MEDIAN_RANGE_M as DEPTH_MEDIAN_RANGE_M  # re-exported: the input checks
 from .rgbd_input import _resize, check_rgbd
 
@@ -360,10 +360,10 @@ class Predictor:
     see docs/experiments.md, "The semantic head against distractor peaks").
 
     ``precision``: the network's arithmetic (``quantize.choose_precision``). ``"auto"`` (default) is bf16 on a
-    CPU with native bf16 and fp32 elsewhere. ``"int8"`` runs ``quantize.int8_model``: the fine-tuned int8 weights
-    where they exist (the shipped network has them), else calibrated ones. It takes about two thirds of fp32's
-    time on an AVX2 CPU (notebook 08; docs/experiments.md, "int8 fine-tuned"). ``self.precision`` holds the
-    path chosen.
+    CPU with native bf16; elsewhere int8 when ``model`` has fine-tuned int8 weights (the shipped network has
+    them), else fp32. ``"int8"`` runs ``quantize.int8_model``: the fine-tuned int8 weights where they exist,
+    else calibrated ones. It takes about two thirds of fp32's time on an AVX2 CPU (notebook 08;
+    docs/experiments.md#int8-auto). ``self.precision`` holds the path chosen.
     """
 
     def __init__(self, model, autoencoder, cfg, device=None, threshold: float | None = None,
@@ -389,7 +389,8 @@ class Predictor:
         self.unit_diagonal = bool(unit_diagonal)
 
         self.device = torch.device(device) if device is not None else default_device()
-        self.precision = choose_precision(precision, self.device)  # fp32, bf16 or int8 (quantize module)
+        self.precision = choose_precision(precision, self.device,  # fp32, bf16 or int8 (quantize module)
+                                          int8_ready=lambda: finetuned_file(cfg, model) is not None)
         if self.precision == "int8":
             self.model = int8_model(model, cfg)
         else:  # a folded copy, bf16 weights on a CPU with native bf16

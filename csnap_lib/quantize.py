@@ -24,9 +24,9 @@ training: a short run of the training loss through the int8 rounding, so that th
 with it (``python -m csnap_lib.train.int8 finetune``). Its result is a file of int8 weights of its own,
 shipped beside the float network, which :func:`int8_model` loads instead of calibrating.
 
-:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it and fp32 elsewhere. int8 runs
-only when asked for: even fine-tuned, it moves some refined figures by more than a point (docs/experiments.md,
-"int8 fine-tuned").
+:func:`choose_precision` picks the path: ``"auto"`` is bf16 where the CPU has it. Elsewhere it is int8 for a
+network with fine-tuned int8 weights (the shipped one has them) and fp32 for one without
+(docs/experiments.md#int8-auto).
 The ``CSNAP_PRECISION`` environment variable (``fp32``, ``bf16``, ``int8``) overrides ``auto``.
 ``inference.Predictor(precision=...)`` and ``python -m csnap_lib.evaluate --precision`` take the same names.
 """
@@ -65,14 +65,17 @@ def int8_available() -> bool:
     return ENGINE in torch.backends.quantized.supported_engines
 
 
-def choose_precision(precision: str = "auto", device=None) -> str:
+def choose_precision(precision: str = "auto", device=None, int8_ready=False) -> str:
     """The inference path for ``precision`` on ``device``: ``"fp32"``, ``"bf16"`` or ``"int8"`` (notebook 08).
 
-    ``device`` is a str, a ``torch.device`` or None (CUDA when available, else the CPU).
+    ``device`` is a str, a ``torch.device`` or None (CUDA when available, else the CPU). ``int8_ready`` (a
+    bool, or a function returning one, called only when needed) says whether fine-tuned int8 weights exist
+    for the network (:func:`finetuned_file`).
 
     ``"auto"`` reads ``CSNAP_PRECISION`` first; unset, it is ``"bf16"`` on CUDA (autocast) and on CPUs with
-    native bf16, ``"fp32"`` otherwise. int8 runs only when asked for. Why: even fine-tuned, it moves some
-    refined figures by more than a point (docs/experiments.md, "int8 fine-tuned"). A ``ValueError`` names
+    native bf16. Elsewhere it is ``"int8"`` when the network has fine-tuned int8 weights, else ``"fp32"``.
+    Why: fine-tuned, int8 is about a third faster than fp32 on an AVX2 CPU and no test figure falls by a
+    point; calibrated alone, it costs refined figures (docs/experiments.md#int8-auto). A ``ValueError`` names
     the problem when a path cannot run here: bf16 on a CPU without native bf16 would be emulated (slow), and
     int8 runs on the CPU only.
     """
@@ -85,7 +88,10 @@ def choose_precision(precision: str = "auto", device=None) -> str:
         if precision not in PRECISIONS:
             raise ValueError(f"{PRECISION_ENV} must be one of {PRECISIONS}, got {precision!r}")
     if precision == "auto":
-        return "bf16" if device.type == "cuda" or cpu_has_bf16() else "fp32"
+        if device.type == "cuda" or cpu_has_bf16():
+            return "bf16"
+        ready = int8_ready() if callable(int8_ready) else bool(int8_ready)
+        return "int8" if ready and int8_available() else "fp32"
     if precision == "bf16" and device.type == "cpu" and not cpu_has_bf16():
         raise ValueError(f"{source}={precision!r}: this CPU has no native bf16 (AMX-BF16 or AVX512-BF16); "
                          "use fp32 or int8")
@@ -304,6 +310,15 @@ def shipped_entry(cfg: Config, key: str) -> dict | None:
         if entry.get("kind") == INT8_KIND and entry.get("preset") == cfg.name and entry.get("weights_key") == key:
             return entry
     return None
+
+
+def shipped_int8_ready(cfg: Config) -> bool:
+    """Whether the shipped weights of preset ``cfg`` include int8 weights made for its shipped network (the
+    precision ``"auto"`` picks for it on a CPU without native bf16; ``python -m csnap_lib.bench`` reports it)."""
+    files = weights.read_manifest()["files"]
+    nets = {e.get("file") for e in files if e.get("kind") == "net" and e.get("preset") == cfg.name}
+    return any(e.get("kind") == INT8_KIND and e.get("preset") == cfg.name and e.get("for_file") in nets
+               for e in files)
 
 
 def finetuned_file(cfg: Config, model: nn.Module, key: str | None = None) -> Path | None:

@@ -40,12 +40,15 @@ def _model(seed=0):
 def test_choose_precision_rules(monkeypatch):
     monkeypatch.delenv(quantize.PRECISION_ENV, raising=False)
     monkeypatch.setattr(quantize, "cpu_has_bf16", lambda: True)
-    assert quantize.choose_precision("auto", "cpu") == "bf16"
+    assert quantize.choose_precision("auto", "cpu", int8_ready=lambda: 1 / 0) == "bf16"  # not even asked
     monkeypatch.setattr(quantize, "cpu_has_bf16", lambda: False)
     monkeypatch.setattr(quantize, "int8_available", lambda: True)
-    assert quantize.choose_precision("auto", "cpu") == "fp32"  # int8 only when asked for
+    assert quantize.choose_precision("auto", "cpu") == "fp32"  # a network without fine-tuned int8 weights
+    assert quantize.choose_precision("auto", "cpu", int8_ready=True) == "int8"
+    assert quantize.choose_precision("auto", "cpu", int8_ready=lambda: True) == "int8"
     assert quantize.choose_precision("int8", "cpu") == "int8"
     monkeypatch.setattr(quantize, "int8_available", lambda: False)
+    assert quantize.choose_precision("auto", "cpu", int8_ready=True) == "fp32"  # no int8 kernels
     assert quantize.choose_precision("fp32", "cpu") == "fp32"
     with pytest.raises(ValueError, match="no native bf16"):
         quantize.choose_precision("bf16", "cpu")
@@ -188,8 +191,11 @@ def test_finetuned_weights_load_ship_and_are_picked_by_auto(data_root, tmp_path,
 
     monkeypatch.delenv(quantize.PRECISION_ENV, raising=False)
     monkeypatch.setattr(quantize, "cpu_has_bf16", lambda: False)
-    assert inference.Predictor(model, ae, SMALL, device="cpu").precision == "fp32"  # int8 only when asked for
-    assert inference.Predictor(model, ae, SMALL, device="cpu", precision="int8").model.source == "finetuned"
+    auto = inference.Predictor(model, ae, SMALL, device="cpu")  # fine-tuned int8 weights: auto picks them
+    assert auto.precision == "int8" and auto.model.source == "finetuned"
+    assert inference.Predictor(other, ae, SMALL, device="cpu").precision == "fp32"  # none for this network
+    assert inference.Predictor(model, ae, SMALL, device="cpu", precision="fp32").precision == "fp32"
+    assert not quantize.shipped_int8_ready(SMALL)
 
     torch.save({**payload, "weights_key": quantize.weights_key(other)}, stray)
     with pytest.raises(ValueError, match="not the shipped network's"):
@@ -197,10 +203,12 @@ def test_finetuned_weights_load_ship_and_are_picked_by_auto(data_root, tmp_path,
     entry = int8.ship(SMALL, path)
     assert entry["weights_key"] == key and (shipped / entry["file"]).is_file()
     assert [e["kind"] for e in weights.read_manifest(shipped)["files"]].count(quantize.INT8_KIND) == 1
+    assert quantize.shipped_int8_ready(SMALL)
     path.unlink()  # the shipped copy is found now
     assert quantize.finetuned_file(SMALL, model) == shipped / entry["file"]
     weights.ship(SMALL, folder=shipped)  # a new network: the int8 entry goes
     assert all(e["kind"] != quantize.INT8_KIND for e in weights.read_manifest(shipped)["files"])
+    assert not quantize.shipped_int8_ready(SMALL)
 
 
 @needs_int8
