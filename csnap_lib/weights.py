@@ -166,7 +166,7 @@ def missing_message(cfg: Config, kinds=KINDS) -> str | None:
     what = " and ".join({"ae": "auto-encoder", "net": "network"}[k] for k in missing)
     where = "your trained weights (CSNAP_WEIGHTS=trained)" if choice() == "trained" else "weights"
     if cfg.name == "course":
-        how = "`make weights` (about 40 min on a CPU with AMX-BF16, 85 min on an AVX2-only CPU)"
+        how = "`make weights` (under an hour on a CPU with AMX-BF16, about 100 min on an AVX2-only CPU)"
     elif cfg.name == "tiny":
         how = "`python -m csnap_lib.train --preset tiny` (under a minute)"
     else:
