@@ -179,6 +179,20 @@ def prepare_model(model: nn.Module, device=None) -> nn.Module:
     return model.to(device=device, memory_format=torch.channels_last)
 
 
+def _conv_bn_pairs(model: nn.Module) -> list:
+    """``(seq, i, conv_name, bn_name)`` of every ``Conv2d -> BatchNorm2d`` pair ``seq[i], seq[i + 1]`` in
+    ``model``'s ``Sequential`` s (the names are the modules' names): the pairs :func:`fold_batchnorm` merges and
+    :func:`unfold_batchnorm` restores. A list, so the caller may replace the modules."""
+    pairs = []
+    for seq_name, seq in model.named_modules():
+        if not isinstance(seq, nn.Sequential):
+            continue
+        prefix = f"{seq_name}." if seq_name else ""
+        pairs += [(seq, i, f"{prefix}{i}", f"{prefix}{i + 1}") for i in range(len(seq) - 1)
+                  if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d)]
+    return pairs
+
+
 def fold_batchnorm(model: nn.Module) -> nn.Module:
     """An inference copy of ``model`` with every ``Conv2d -> BatchNorm2d`` pair folded into one conv.
 
@@ -188,34 +202,19 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     so training it trains the function inference runs (``train.network.finetune_folded``, notebook 07).
     """
     folded = copy.deepcopy(model).eval()
-    for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
-        for i in range(len(seq) - 1):
-            conv, bn = seq[i], seq[i + 1]
-            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
-                continue
-            with torch.no_grad():
-                k = bn.weight / torch.sqrt(bn.running_var + bn.eps)  # (C_out,)
-                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
-                new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
-                                conv.padding, conv.dilation, conv.groups, bias=True).to(conv.weight.device)
-                new.weight.copy_(conv.weight * k.view(-1, 1, 1, 1))
-                new.bias.copy_((bias - bn.running_mean) * k + bn.bias)
-            if conv.weight.is_contiguous(memory_format=torch.channels_last):
-                new = new.to(memory_format=torch.channels_last)
-            seq[i], seq[i + 1] = new, nn.Identity()
+    for seq, i, _, _ in _conv_bn_pairs(folded):
+        conv, bn = seq[i], seq[i + 1]
+        with torch.no_grad():
+            k = bn.weight / torch.sqrt(bn.running_var + bn.eps)  # (C_out,)
+            bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+            new = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
+                            conv.padding, conv.dilation, conv.groups, bias=True).to(conv.weight.device)
+            new.weight.copy_(conv.weight * k.view(-1, 1, 1, 1))
+            new.bias.copy_((bias - bn.running_mean) * k + bn.bias)
+        if conv.weight.is_contiguous(memory_format=torch.channels_last):
+            new = new.to(memory_format=torch.channels_last)
+        seq[i], seq[i + 1] = new, nn.Identity()
     return folded
-
-
-def _conv_bn_pairs(model: nn.Module):
-    """``(conv_name, bn_name, conv, bn)`` of every ``Conv2d -> BatchNorm2d`` pair in ``model``'s ``Sequential`` s:
-    the pairs :func:`fold_batchnorm` merges."""
-    for seq_name, seq in model.named_modules():
-        if not isinstance(seq, nn.Sequential):
-            continue
-        prefix = f"{seq_name}." if seq_name else ""
-        for i in range(len(seq) - 1):
-            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
-                yield f"{prefix}{i}", f"{prefix}{i + 1}", seq[i], seq[i + 1]
 
 
 def unfold_batchnorm(model: nn.Module, folded: nn.Module) -> nn.Module:
@@ -230,8 +229,8 @@ def unfold_batchnorm(model: nn.Module, folded: nn.Module) -> nn.Module:
     src = dict(folded.named_modules())
     paired = set()
     with torch.no_grad():
-        for conv_name, bn_name, conv, bn in _conv_bn_pairs(model):
-            new = src.get(conv_name)
+        for seq, i, conv_name, bn_name in _conv_bn_pairs(model):
+            conv, bn, new = seq[i], seq[i + 1], src.get(conv_name)
             if not isinstance(new, nn.Conv2d) or new.bias is None or new.weight.shape != conv.weight.shape:
                 raise ValueError(f"unfold_batchnorm: {conv_name} of the folded copy is not a folded convolution")
             conv.weight.copy_(new.weight)
