@@ -38,7 +38,8 @@ At another image size they scale with the image area (``targets.min_pixels_at``)
 
 
 FINGERPRINT_NEUTRAL = {"net": {"inputs": "rgbd", "finetune_steps": 0, "finetune_lr": 5e-5},
-                       "data": {"camera_distance_m": [0.55, 1.3], "camera_elevation_deg": [25.0, 65.0]}}
+                       "data": {"camera_distance_m": [0.55, 1.3], "camera_elevation_deg": [25.0, 65.0],
+                                "focal_scale": 1.0, "layout_scale": 1.0}}
 """Fields added after weights were shipped, with the value that means "as before".
 
 :meth:`Config.fingerprint` leaves a field out while it holds this value, so adding it kept every key.
@@ -97,6 +98,10 @@ class DataConfig:
     # the band the generator draws its cameras from (scenes.sample_camera; the camera sweep of notebook 09)
     camera_distance_m: tuple = (0.55, 1.3)  # from the point the camera looks at
     camera_elevation_deg: tuple = (25.0, 65.0)  # above the table plane
+    # the camera's focal length over the course camera's (geometry.intrinsics); 2 gives an object the pixels
+    # it has in the paper's 640x480 images, over a quarter of the view
+    focal_scale: float = 1.0
+    layout_scale: float = 1.0  # the radius of the area the objects stand in, over the default (scenes.sample_scene)
 
     def __post_init__(self):
         # scenes.sample_scene draws between min_objects and max_objects objects, at least one
@@ -113,14 +118,20 @@ class DataConfig:
             raise ValueError("DataConfig needs 0 < low <= high for camera_distance_m (m) and 0 < low <= high < 90 "
                              f"for camera_elevation_deg (degrees), got {self.camera_distance_m!r} and "
                              f"{self.camera_elevation_deg!r}")
+        for name in ("focal_scale", "layout_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.25 <= value <= 4:
+                raise ValueError(f"DataConfig.{name} must be a number in [0.25, 4], got {value!r}")
+            object.__setattr__(self, name, float(value))
 
     @property
     def default_cameras(self) -> bool:
-        """Whether the camera band is the generator's default (``scenes.CAMERA_DISTANCE_M`` and
-        ``CAMERA_ELEVATION_DEG``), the band every shipped network was trained on."""
+        """Whether the cameras and the layout are the generator's default (the band ``scenes.CAMERA_DISTANCE_M``
+        and ``CAMERA_ELEVATION_DEG``, ``focal_scale`` and ``layout_scale`` 1), as every shipped network saw."""
         neutral = FINGERPRINT_NEUTRAL["data"]  # lists, as a stored configuration holds them
         return (list(self.camera_distance_m) == neutral["camera_distance_m"]
-                and list(self.camera_elevation_deg) == neutral["camera_elevation_deg"])
+                and list(self.camera_elevation_deg) == neutral["camera_elevation_deg"]
+                and self.focal_scale == neutral["focal_scale"] and self.layout_scale == neutral["layout_scale"])
 
 
 @dataclass(frozen=True)

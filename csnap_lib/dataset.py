@@ -154,7 +154,8 @@ def sample_spec(cfg: Config, split: str, rng: np.random.Generator) -> "scenes.Sc
     return scenes.sample_scene(rng, cfg.render.width, cfg.render.height, cats, distractors,
                                cfg.data.min_objects, cfg.data.max_objects, cfg.data.p_distractor,
                                camera_distance_m=cfg.data.camera_distance_m,
-                               camera_elevation_deg=cfg.data.camera_elevation_deg)
+                               camera_elevation_deg=cfg.data.camera_elevation_deg,
+                               focal_scale=cfg.data.focal_scale, layout_scale=cfg.data.layout_scale)
 
 
 def make_scene(cfg: Config, split: str, index: int, seed: int, renderer) -> dict:
@@ -338,7 +339,7 @@ def generate(cfg: Config, split: str, n: int, seed: int, out, workers: int = 1,
         "count": mine,
         "width": cfg.render.width,
         "height": cfg.render.height,
-        "K": geometry.intrinsics(cfg.render.width, cfg.render.height).tolist(),
+        "K": geometry.intrinsics(cfg.render.width, cfg.render.height, cfg.data.focal_scale).tolist(),
         "split_parameters": params,
         "parameters": {"shapes": cfg.to_dict()["shapes"], "data": cfg.to_dict()["data"],
                        "instances_per_class": params["instances_per_class"],
@@ -378,7 +379,9 @@ def split_parameters(cfg: Config, split: str, seed: int) -> dict:
     """
     cats, distractors = instance_seeds(cfg, split)
     band = {} if cfg.data.default_cameras else {"camera_distance_m": list(cfg.data.camera_distance_m),
-                                                 "camera_elevation_deg": list(cfg.data.camera_elevation_deg)}
+                                                 "camera_elevation_deg": list(cfg.data.camera_elevation_deg),
+                                                 **{k: getattr(cfg.data, k) for k in ("focal_scale", "layout_scale")
+                                                    if getattr(cfg.data, k) != 1.0}}
     return json.loads(json.dumps({
         "format_version": FORMAT_VERSION,
         "generator_version": shapes.GENERATOR_VERSION,

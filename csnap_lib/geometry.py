@@ -44,17 +44,23 @@ def _as_array(x, name: str, shape_tail: tuple, dtype=np.float64) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- intrinsics
-def intrinsics(width: int, height: int) -> np.ndarray:
+def intrinsics(width: int, height: int, focal_scale: float = 1.0) -> np.ndarray:
     """The course camera ``K`` (3x3, float64) at ``width x height``: NOCS CAMERA scaled (notebook 01).
 
     Scaling keeps the pixel-centre convention: a pixel edge at 0 maps to 0, so
     ``c' = (c + 0.5) * ratio - 0.5``. At 640x480 this is exactly fx = fy = 577.5, cx = 319.5, cy = 239.5.
+    ``focal_scale`` multiplies fx and fy (a narrower view, ``config.DataConfig.focal_scale``); the centre stays.
     """
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"intrinsics: width and height must be positive, got {width}x{height}")
+    if not float(focal_scale) > 0:
+        raise ValueError(f"intrinsics: focal_scale must be positive, got {focal_scale!r}")
     sx = width / NOCS_CAMERA["width"]
     sy = height / NOCS_CAMERA["height"]
-    return scale_intrinsics_xy(_k_from(NOCS_CAMERA), sx, sy)
+    K = scale_intrinsics_xy(_k_from(NOCS_CAMERA), sx, sy)
+    K[0, 0] *= float(focal_scale)
+    K[1, 1] *= float(focal_scale)
+    return K
 
 
 def _k_from(c: dict) -> np.ndarray:

@@ -109,13 +109,16 @@ def camera_at(distance_m: float, elevation_deg: float, azimuth_rad: float, targe
 def sample_scene(rng: np.random.Generator, width: int, height: int, category_seeds: dict,
                  distractor_seeds, min_objects: int = 2, max_objects: int = 6,
                  p_distractor: float = 0.5, max_tries: int = 200, camera_distance_m=CAMERA_DISTANCE_M,
-                 camera_elevation_deg=CAMERA_ELEVATION_DEG) -> SceneSpec:
+                 camera_elevation_deg=CAMERA_ELEVATION_DEG, focal_scale: float = 1.0,
+                 layout_scale: float = 1.0) -> SceneSpec:
     """Draw a random tabletop scene (notebook 03).
 
     ``category_seeds`` maps each class id 1..6 to the instance seeds this split may use (train scenes use
     training instances, test scenes only novel ones); ``distractor_seeds`` likewise for class 0.
     Objects do not interpenetrate: their footprints (circles around the rotated canonical box) are kept apart.
-    The camera comes from :func:`sample_camera` with the band ``camera_distance_m`` and ``camera_elevation_deg``.
+    The camera comes from :func:`sample_camera` with the band ``camera_distance_m`` and ``camera_elevation_deg``,
+    its intrinsics from ``geometry.intrinsics(width, height, focal_scale)``. ``layout_scale`` scales the radius
+    of the area the objects stand in (below 1 for a narrower view; objects that find no room are left out).
     """
     if not 1 <= min_objects <= max_objects:
         raise ValueError(f"sample_scene: need 1 <= min_objects <= max_objects, got {min_objects}, {max_objects}")
@@ -125,7 +128,7 @@ def sample_scene(rng: np.random.Generator, width: int, height: int, category_see
         classes.append(0)
     placed: list[SceneObject] = []
     footprints: list[tuple[float, float, float]] = []  # (x, z, radius)
-    spread = 0.18 + 0.025 * len(classes)  # radius of the area objects are scattered over (m)
+    spread = (0.18 + 0.025 * len(classes)) * float(layout_scale)  # radius of the area objects are scattered over (m)
     for cid in classes:
         cid = int(cid)
         pool = distractor_seeds if cid == 0 else category_seeds[cid]
@@ -155,7 +158,7 @@ def sample_scene(rng: np.random.Generator, width: int, height: int, category_see
         d = rng.normal(size=3) + np.array([0.0, 0.6, 1.0])
         lights.append((d / np.linalg.norm(d), float(rng.uniform(1.5, 4.0)), random_color(rng, (0, 0.15), (0.9, 1))))
     return SceneSpec(
-        objects=placed, T_cam_world=T_cam_world, K=geometry.intrinsics(width, height), width=width, height=height,
+        objects=placed, T_cam_world=T_cam_world, K=geometry.intrinsics(width, height, focal_scale), width=width, height=height,
         table_color=random_color(rng, (0.05, 0.6), (0.25, 0.9)), table_tiles=int(rng.choice([1, 4, 8, 16])),
         background=random_color(rng, (0.0, 0.5), (0.1, 0.9)), ambient=float(rng.uniform(0.25, 0.5)), lights=lights)
 

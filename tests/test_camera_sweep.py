@@ -133,7 +133,8 @@ def test_the_default_band_is_written_once():
     d = DataConfig()
     assert d.camera_distance_m == scenes.CAMERA_DISTANCE_M and d.camera_elevation_deg == scenes.CAMERA_ELEVATION_DEG
     assert FINGERPRINT_NEUTRAL["data"] == {"camera_distance_m": list(scenes.CAMERA_DISTANCE_M),
-                                           "camera_elevation_deg": list(scenes.CAMERA_ELEVATION_DEG)}
+                                           "camera_elevation_deg": list(scenes.CAMERA_ELEVATION_DEG),
+                                           "focal_scale": d.focal_scale, "layout_scale": d.layout_scale}
     # a band written with ints, floats or a list is one band: one folder, one key
     same = [preset("course").replace(data={"camera_distance_m": b}) for b in ((1, 2), (1.0, 2.0), [1, 2.0])]
     assert len({c.data_folder for c in same}) == 1 and len({weights.fingerprint(c, "net") for c in same}) == 1
@@ -145,3 +146,28 @@ def test_a_folder_of_another_band_is_stale_for_the_default_one(tmp_path):
     assert "camera_distance_m" in (dataset._stale_parameters(tmp_path, default) or "")
     wide = dataset.split_parameters(CFG.replace(data=WIDE), "test", CFG.scene_seed("test"))
     assert dataset._stale_parameters(tmp_path, wide) is None
+
+
+NARROW = {"focal_scale": 2.0, "layout_scale": 0.7}
+
+
+def test_a_narrower_camera_doubles_the_pixels_and_keeps_its_own_folder():
+    course = preset("course")
+    narrow = course.replace(data=NARROW)
+    assert not narrow.data.default_cameras and narrow.data_folder != course.data_folder
+    assert weights.fingerprint(narrow, "net") != weights.fingerprint(course, "net")
+    assert "focal_scale" not in dataset.split_parameters(course, "train", 0)  # old manifests still match
+    assert dataset.split_parameters(narrow, "train", 0)["focal_scale"] == 2.0
+    spec = dataset.sample_spec(CFG, "test", np.random.default_rng([5, 0]))
+    near = dataset.sample_spec(CFG.replace(data=NARROW), "test", np.random.default_rng([5, 0]))
+    assert np.allclose(near.K[:2, :2], 2 * spec.K[:2, :2]) and np.allclose(near.K[:2, 2], spec.K[:2, 2])
+    # the objects stand closer to the table centre: within 0.7 of the largest area of the default layout
+    bound = 0.7 * (0.18 + 0.025 * (CFG.data.max_objects + 1))  # scenes.sample_scene's spread, one distractor
+    radii = {}
+    for name, c in (("narrow", CFG.replace(data=NARROW)), ("default", CFG)):
+        draws = [dataset.sample_spec(c, "train", np.random.default_rng([7, k])) for k in range(20)]
+        radii[name] = [np.hypot(o.T_world_obj[0, 3], o.T_world_obj[2, 3]) for d in draws for o in d.objects]
+    assert max(radii["narrow"]) <= bound < max(radii["default"])
+    for bad in ({"focal_scale": 0.0}, {"layout_scale": 9.0}, {"focal_scale": True}, {"layout_scale": "1"}):
+        with pytest.raises(ValueError, match="DataConfig"):
+            course.replace(data=bad)

@@ -16,6 +16,12 @@ def test_intrinsics_nocs_camera_and_scaling():
     assert np.allclose((uv640 + 0.5) / 2, uv320 + 0.5)
     with pytest.raises(ValueError):
         g.intrinsics(0, 10)
+    # a narrower view: the focal lengths scale, the principal point stays; a point keeps its offset times 2
+    K4 = g.intrinsics(320, 240, focal_scale=2.0)
+    assert np.allclose(K4, [[577.5, 0, 159.5], [0, 577.5, 119.5], [0, 0, 1]])
+    assert np.allclose(g.project(p, K4) - K4[:2, 2], 2 * (uv320 - K2[:2, 2]))
+    with pytest.raises(ValueError, match="focal_scale"):
+        g.intrinsics(320, 240, focal_scale=0.0)
 
 
 def test_project_backproject_round_trip(rng):

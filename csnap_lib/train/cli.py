@@ -51,6 +51,11 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
                         help="draw the training cameras this far (m) from the table centre (default: the preset's)")
     parser.add_argument("--camera-elevation", type=float, nargs=2, metavar=("LOW", "HIGH"),
                         help="draw the training cameras this high above the table (degrees; default: the preset's)")
+    parser.add_argument("--focal-scale", type=float, metavar="F",
+                        help="the cameras' focal length over the course camera's (default 1; 2: the paper's pixels "
+                             "per object at 320x240)")
+    parser.add_argument("--layout-scale", type=float, metavar="S",
+                        help="the radius of the area the objects stand in, over the default (default 1)")
     parser.add_argument("--sync-report", type=Path,
                         help="write each rank's parameter checksum to DIR/rank<R>.txt (checks data-parallel sync)")
     parser.add_argument("--quick-eval", type=non_negative_int, default=None, metavar="N",
@@ -61,9 +66,10 @@ def main(argv=None, prog: str = "python -m csnap_lib.train") -> None:
     cfg = preset(args.preset)
     if args.epochs is not None:
         cfg = cfg.replace(net={"epochs": args.epochs})
-    band = {k: tuple(v) for k, v in (("camera_distance_m", args.camera_distance),
-                                      ("camera_elevation_deg", args.camera_elevation)) if v is not None}
-    if band:  # scenes from another camera band: their own folder and their own network (config.Config.data_folder)
+    given = (("camera_distance_m", args.camera_distance), ("camera_elevation_deg", args.camera_elevation),
+             ("focal_scale", args.focal_scale), ("layout_scale", args.layout_scale))
+    band = {k: tuple(v) if isinstance(v, list) else v for k, v in given if v is not None}
+    if band:  # other cameras or another layout: their own scenes and network (config.Config.data_folder)
         try:
             cfg = cfg.replace(data=band)
         except ValueError as exc:
