@@ -63,6 +63,12 @@ def intrinsics(width: int, height: int, focal_scale: float = 1.0) -> np.ndarray:
     return K
 
 
+def intrinsics_of(cfg) -> np.ndarray:
+    """The camera ``K`` (3x3, float64) of a ``config.Config``'s scenes: :func:`intrinsics` at its image size with
+    its ``data.focal_scale``. One place for it: the manifests, the weights and ``Predictor`` read this camera."""
+    return intrinsics(cfg.render.width, cfg.render.height, cfg.data.focal_scale)
+
+
 def _k_from(c: dict) -> np.ndarray:
     return np.array([[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
 

@@ -442,7 +442,7 @@ class Predictor:
         if (H, W) != (h, w):
             rgb, depth = _resize(rgb, h, w, nearest=False), _resize(depth, h, w, nearest=True)
         K_net = geometry.scale_intrinsics_xy(K, sx, sy)
-        K_train = geometry.intrinsics(w, h, self.cfg.data.focal_scale)
+        K_train = geometry.intrinsics_of(self.cfg)
         if abs(K_net[0, 0] / K_train[0, 0] - 1) > 0.05 or abs(K_net[1, 1] / K_train[1, 1] - 1) > 0.05:
             warnings.warn(f"the camera's focal length ({K_net[0, 0]:.1f} px at {w}x{h}) differs from the training "
                           f"camera's ({K_train[0, 0]:.1f} px): translations will be biased", stacklevel=2)
@@ -473,8 +473,7 @@ class Predictor:
         stride = self.cfg.net.output_stride
         pix = cell_to_pixel([p[0] for p in peaks], [p[1] for p in peaks], stride)  # (K, 2) peak cell centres
         if self.translation == "peak":
-            h, w = self.cfg.image_size
-            K = geometry.intrinsics(w, h, self.cfg.data.focal_scale) if K is None else np.asarray(K, dtype=np.float64)
+            K = geometry.intrinsics_of(self.cfg) if K is None else np.asarray(K, dtype=np.float64)
             uv = pix + stride * subcell_offsets(out["heatmap"][0, 0], peaks)[:, ::-1]  # (K, 2) sub-cell (u, v)
             rays = np.concatenate([uv, np.ones((len(peaks), 1))], axis=1) @ np.linalg.inv(K).T  # (K, 3), z = 1
             t = (rays * t[:, 2:3]).astype(t.dtype)  # the regressed depth along the peak's viewing ray

@@ -347,7 +347,7 @@ def save_network(path, model, cfg: Config, history: dict | None = None) -> Path:
     return save_checkpoint(path, {
         "kind": "centersnap", "model": {k: v.detach().cpu().contiguous() for k, v in state.items()},
         "config": cfg.to_dict(), "fingerprint": fingerprint(cfg, "net"), "image_size": list(cfg.image_size),
-        "K": torch.tensor(geometry.intrinsics(cfg.render.width, cfg.render.height, cfg.data.focal_scale)),
+        "K": torch.tensor(geometry.intrinsics_of(cfg)),
         "provenance": provenance(), "history": history or {}})
 
 
