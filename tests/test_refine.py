@@ -14,6 +14,7 @@ from csnap_lib import geometry as G
 from csnap_lib import refine
 from csnap_lib.refine import depth as refine_depth
 from csnap_lib.refine import icp as refine_icp
+from csnap_lib.refine import yaw as refine_yaw
 
 W, H = 160, 120
 K = G.intrinsics(W, H)
@@ -286,6 +287,19 @@ def test_refine_detections_in_threads_equals_one_thread():
         assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
     with pytest.raises(ValueError, match="threads must be at least 1"):
         refine.refine_detections(dets, depth, K, threads=0)
+
+
+def test_refine_detections_uses_one_thread_by_default(monkeypatch):
+    truth, depth, P = two_boxes()
+    dets = [Det(R, t, S, P, class_id=1) for R, t in truth]
+
+    def no_pool(*args, **kwargs):
+        raise AssertionError("a thread pool was started")
+
+    monkeypatch.setattr(refine, "ThreadPoolExecutor", no_pool)
+    assert len(refine.refine_detections(dets, depth, K)) == 2
+    with pytest.raises(AssertionError, match="thread pool"):
+        refine.refine_detections(dets, depth, K, threads=2)
 
 
 # -------------------------------------------------------------------------------------------- yaw search
@@ -643,3 +657,46 @@ def test_screened_yaw_search_turns_round_as_the_full_one():
     screened = refine.yaw_search(P, R0, t, S, depth, K)  # the default screens the candidates
     assert screened.yaw_turn_deg == full.yaw_turn_deg
     assert errors(screened.R, screened.t, R, t)[0] < 3.0
+
+
+def test_the_scores_of_a_run_are_those_of_each_pose_alone(scene):
+    # the ICP scores its updates together after the loop; each score is the one that pose gets on its own
+    _, R, t, depth, P = scene
+    R0, t0 = perturb(R, t, np.random.default_rng(12), deg=4.0, cm=1.5)
+    history = []
+    fit = refine_icp._fit_pose(P, R0, t0, S, depth, K, history=history)
+    assert len(history) > 3
+    for h in history:
+        assert refine_icp._costs(fit.pb, h["R"][None], h["t"][None])[0] == h["cost"]
+    costs = [h["cost"] for h in history]
+    assert fit.state.best[0] == min(costs) and fit.cost0 == costs[0]
+
+
+def test_normals_of_every_pixel_are_those_of_every_other_one(scene):
+    # a block lifted once (every pixel wanted) gives the numbers of the five shifted lifts (every 2nd pixel)
+    _, _, _, depth, _ = scene
+    d = depth.astype(float)
+    every = refine_depth._normals_at(d, K, slice(1, H - 1), slice(1, W - 1), 0.05)
+    other = refine_depth._normals_at(d, K, slice(1, H - 1, 2), slice(1, W - 1, 2), 0.05)
+    assert np.array_equal(every[::2, ::2], other) and np.abs(every).sum() > 100
+
+
+def test_yaw_search_leaves_out_only_points_no_turn_reaches(monkeypatch):
+    R, t, depth = camera_scene(yaw=0.4)
+    P = camera_cloud(1200, np.random.default_rng(3))
+    R0 = R @ G.rot_y(np.pi)
+    kept = []
+    within = refine_yaw._within_reach
+
+    def counting(sc, R_in, t_in):
+        out = within(sc, R_in, t_in)
+        kept.append((len(sc.Qc), len(out.Qc)))
+        return out
+
+    monkeypatch.setattr(refine_yaw, "_within_reach", counting)
+    fewer = refine.yaw_search(P, R0, t, S, depth, K)
+    assert kept and 0 < kept[0][1] < kept[0][0]  # some observed points left out, most kept
+    monkeypatch.setattr(refine_yaw, "_within_reach", lambda sc, R_in, t_in: sc)
+    every = refine.yaw_search(P, R0, t, S, depth, K)
+    assert np.array_equal(fewer.R, every.R) and np.array_equal(fewer.t, every.t)
+    assert fewer.yaw_turn_deg == every.yaw_turn_deg != 0.0

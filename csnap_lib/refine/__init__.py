@@ -171,8 +171,8 @@ def _fit_one(job: tuple):
 
 
 def _thread_count(threads: int | None, n_jobs: int, kwargs: Mapping) -> int:
-    """How many threads fit the poses: ``threads`` (default: torch's thread count, 1 in an evaluation worker),
-    at most one per detection, and 1 when a ``history`` list is to be filled in order."""
+    """How many threads fit the poses: ``threads`` (None: torch's thread count), at most one per detection, and
+    1 when a ``history`` list is to be filled in order."""
     threads = torch.get_num_threads() if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"refine_detections: threads must be at least 1, got {threads}")
@@ -183,7 +183,7 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
                       exclude_others: bool = True, return_results: bool = False,
                       yaw_search_classes: Sequence[int] = YAW_SEARCH_CLASS_IDS,
                       turn_from_refined_classes: Sequence[int] = TURN_FROM_REFINED_CLASS_IDS,
-                      shape_decoder=None, shape_kwargs: Mapping | None = None, threads: int | None = None,
+                      shape_decoder=None, shape_kwargs: Mapping | None = None, threads: int | None = 1,
                       **kwargs):
     """Refine every detection with :func:`refine_pose`; returns refined copies (notebook 10).
 
@@ -205,9 +205,11 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     scaled its decoded cloud to unit diagonal) has its pose fitted with the cloud as decoded, scaled back by
     that diagonal: the decoded faces sit about right and only the extreme corners are thin, so the cloud scaled
     to the corners has its faces about 3 % too far out (see docs/experiments.md, "ICP with the cloud as
-    decoded"). The detections' poses are fitted in ``threads`` threads (default: torch's thread count, so both
-    cores of a laptop and one in each evaluation worker): each fit depends on its own detection only, so the
-    results are those of one thread.
+    decoded"). The detections' poses are fitted one after another; with ``threads`` > 1 (None: torch's thread
+    count) in a pool of that many threads, with the same results (each fit reads its own detection only). Why
+    one by default: a fit is mostly small numpy calls that hold the interpreter's lock, so two threads were
+    slower on one 2-core CPU and a little faster on another (docs/experiments.md, "The poses of an image fitted
+    in threads" and "Refinement: one thread, scores batched").
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
     poses = [_pose_of(det) for det in detections]

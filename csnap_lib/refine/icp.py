@@ -310,11 +310,11 @@ def _pairs(pb: _IcpProblem, X, NX, gate):
     return np.flatnonzero(has), idx[np.arange(len(X)), first][has]
 
 
-def _cost(pb: _IcpProblem, Rm, tm) -> float:
-    """The pose's score, the mean of its :func:`_pose_terms` on the fixed sample of observed points: lower
-    explains more."""
-    each, _ = _pose_terms(pb.model, Rm[None], tm[None], pb.Qc, pb.Nc, pb.max_corr_dist, pb.huber, pb.normal_cos)
-    return float(each[0].mean())
+def _costs(pb: _IcpProblem, Rs, ts) -> list[float]:
+    """The scores of T poses (``Rs`` (T, 3, 3), ``ts`` (T, 3)), each the mean of its :func:`_pose_terms` on the
+    fixed sample of observed points: lower explains more. One call for all T: one k-d tree query."""
+    each, _ = _pose_terms(pb.model, Rs, ts, pb.Qc, pb.Nc, pb.max_corr_dist, pb.huber, pb.normal_cos)
+    return [float(row.mean()) for row in each]
 
 
 def _stats(pb: _IcpProblem, Rm, tm):
@@ -371,9 +371,11 @@ class _IcpState:
 def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history) -> _IcpState:
     """The ICP loop from ``st`` for at most ``iterations`` more updates: the gate shrinking from
     ``max_corr_dist`` to ``gate_floor`` (by update number ``st.k`` onwards), each rotation kept within
-    ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`."""
-    best, Rk, tk, cost_k = st.best, st.R.copy(), st.t.copy(), st.cost
-    k, converged = st.k, st.converged
+    ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`. No update depends on
+    a score, so the new iterates are scored together after the loop (one :func:`_costs` call, far less
+    overhead than one per update), and the best pose seen is then found in the same order."""
+    Rk, tk, k, converged = st.R.copy(), st.t.copy(), st.k, st.converged
+    iterates = []  # (R, t, n_pairs, gate) of each update
     for _ in range(int(iterations)):
         if converged:
             break
@@ -390,14 +392,19 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
         tk = Rd @ (tk - c) + c + step[3:]
         if max_rotation_deg is not None:
             Rk = _limit_rotation(Rk, R0, np.radians(max_rotation_deg))
-        cost_k = _cost(pb, Rk, tk)
         k += 1
-        if history is not None:
-            history.append({"R": Rk.copy(), "t": tk.copy(), "cost": cost_k, "n_pairs": int(len(i)), "gate": gate})
-        if cost_k < best[0]:
-            best = (cost_k, Rk.copy(), tk.copy())
+        iterates.append((Rk.copy(), tk.copy(), int(len(i)), gate))
         converged = bool(np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5)
-    return _IcpState(k, Rk, tk, cost_k, best, converged)
+    if not iterates:
+        return _IcpState(k, Rk, tk, st.cost, st.best, converged)
+    costs = _costs(pb, [it[0] for it in iterates], [it[1] for it in iterates])
+    best = st.best
+    for (R_i, t_i, n_pairs, gate), cost_i in zip(iterates, costs, strict=True):
+        if history is not None:
+            history.append({"R": R_i.copy(), "t": t_i.copy(), "cost": cost_i, "n_pairs": n_pairs, "gate": gate})
+        if cost_i < best[0]:
+            best = (cost_i, R_i.copy(), t_i.copy())
+    return _IcpState(k, Rk, tk, costs[-1], best, converged)
 
 
 @dataclass(frozen=True, eq=False)
@@ -442,7 +449,7 @@ def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIO
     Q, N, step = observed[:3]
     pb = _icp_problem(model if model is not None else _model(P, s), d, K, Q, N, step, max_corr_dist, huber)
 
-    cost0 = _cost(pb, R0, t0)
+    cost0 = _costs(pb, R0[None], t0[None])[0]
     if history is not None:
         history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
     st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, cost0, (cost0, R0, t0)), iterations, max_rotation_deg, history)

@@ -84,6 +84,20 @@ def _turn_scorer(model: _Model, base: RefineResult, d, Kc, exclude_mask, free_sp
     return _TurnScorer(model, Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
 
 
+def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnScorer:
+    """``sc`` with only the observed points that some turn of the model about ``R_in``'s up axis at ``t_in`` can
+    explain: a point farther from that axis than the model's farthest point plus ``max_corr_dist``, or beyond its
+    height range by that much, has no model point that near at any turn. Why: only points that some turn explains
+    enter the comparison (:func:`yaw_search`), so the others need no k-d tree query."""
+    local = (sc.Qc - t_in) @ R_in  # (n, 3) object frame of the unturned pose; a turn keeps y and the radius
+    sP = sc.model.sP
+    reach = sc.max_corr_dist + 1e-9  # a little beyond it: no point that rounding might bring within it is lost
+    radius = np.hypot(local[:, 0], local[:, 2])
+    keep = ((radius <= np.hypot(sP[:, 0], sP[:, 2]).max() + reach)
+            & (local[:, 1] >= sP[:, 1].min() - reach) & (local[:, 1] <= sP[:, 1].max() + reach))
+    return dataclasses.replace(sc, Qc=sc.Qc[keep], Nc=sc.Nc[keep])
+
+
 def _turn_terms(sc: _TurnScorer, Rs, ts):
     """The per-observed-point residuals (T, n) and the free-space terms (T,) of T poses (:func:`_pose_terms`)."""
     return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.d, K=sc.K,
@@ -143,6 +157,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     R_in = geometry.svd_plus(np.asarray(R, dtype=np.float64))
     t_in = np.asarray(t if turn_from == "predicted" else base.t, dtype=np.float64).reshape(3)
     turned = np.stack([R_in @ geometry.rot_y(a) for a in angles])  # (T, 3, 3)
+    scorer = _within_reach(scorer, R_in, t_in)
     each, free = _turn_terms(scorer, turned, np.broadcast_to(t_in, (len(turned), 3)))  # (T, n), (T,)
     # only the observed points that some turn explains tell the turns apart (the table and the neighbours
     # inside the widened box are unexplained by all of them and would only dilute the comparison)
