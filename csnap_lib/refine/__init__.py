@@ -206,10 +206,11 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     that diagonal: the decoded faces sit about right and only the extreme corners are thin, so the cloud scaled
     to the corners has its faces about 3 % too far out (see docs/experiments.md, "ICP with the cloud as
     decoded"). The detections' poses are fitted one after another; with ``threads`` > 1 (None: torch's thread
-    count) in a pool of that many threads, with the same results (each fit reads its own detection only). Why
-    one by default: a fit is mostly small numpy calls that hold the interpreter's lock, so two threads were
-    slower on one 2-core CPU and a little faster on another (docs/experiments.md, "The poses of an image fitted
-    in threads" and "Refinement: one thread, scores batched").
+    count) in a pool of that many threads (at most one per detection; one when ``history`` is given), with the
+    same results (each fit reads its own detection only). Why one by default: a fit is mostly small numpy
+    calls that hold the interpreter's lock, so two threads were slower on one 2-core CPU and a little faster on
+    another (docs/experiments.md, "The poses of an image fitted in threads" and "Refinement: one thread, scores
+    batched").
     """
     d, Kc = _check_depth_k(depth, K, "refine_detections")
     poses = [_pose_of(det) for det in detections]
@@ -228,7 +229,7 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
         jobs.append((fit, P, R, t, s, d_icp, Kc, mask, args))
         masks.append(mask)
     workers = _thread_count(threads, len(jobs), kwargs)
-    if workers > 1:  # numpy and the k-d trees release the GIL for their loops
+    if workers > 1:  # the k-d tree queries release the interpreter's lock (the small numpy calls do not)
         with ThreadPoolExecutor(workers) as pool:
             results = list(pool.map(_fit_one, jobs))
     else:

@@ -85,10 +85,10 @@ def _turn_scorer(model: _Model, base: RefineResult, d, Kc, exclude_mask, free_sp
 
 
 def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnScorer:
-    """``sc`` with only the observed points that some turn of the model about ``R_in``'s up axis at ``t_in`` can
-    explain: a point farther from that axis than the model's farthest point plus ``max_corr_dist``, or beyond its
-    height range by that much, has no model point that near at any turn. Why: only points that some turn explains
-    enter the comparison (:func:`yaw_search`), so the others need no k-d tree query."""
+    """``sc`` keeping only the observed points (``Qc``, ``Nc``) that some turn of the model about ``R_in``'s up
+    axis at ``t_in`` can explain: none farther from that axis than the model reaches plus ``max_corr_dist``, nor
+    beyond its height range by that much. Why: :func:`yaw_search` scores every pose, the fitted ones too, on the
+    points some turn explains alone, so the others need no k-d tree query and the scores stay the same."""
     local = (sc.Qc - t_in) @ R_in  # (n, 3) object frame of the unturned pose; a turn keeps y and the radius
     sP = sc.model.sP
     reach = sc.max_corr_dist + 1e-9  # a little beyond it: no point that rounding might bring within it is lost
