@@ -68,20 +68,17 @@ def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
 def _normals_at(d: np.ndarray, K: np.ndarray, rows: slice, cols: slice, max_rel_jump: float) -> np.ndarray:
     """:func:`estimate_normals` at the pixels ``d[rows, cols]`` (slices, a step allowed, none on the border of
     ``d`` (H, W) float64): (h, w, 3), from the 3D points of each pixel's four neighbours."""
-    if (rows.step or 1) == 1 and (cols.step or 1) == 1:
-        # every pixel wanted: lift the block grown by one pixel once and take the shifted views of it (the same
-        # numbers as lifting each shifted block, for a fifth of the work)
-        r0, r1, c0, c1 = rows.start - 1, rows.stop + 1, cols.start - 1, cols.stop + 1
-        block_d, block_p = d[r0:r1, c0:c1], _backproject_pixels(d, K, slice(r0, r1), slice(c0, c1))
+    # lift the block of the wanted pixels grown by one pixel once; each neighbour is a shifted view of it (the
+    # same numbers as lifting every shifted set of pixels on its own, in one call instead of five)
+    step_r, step_c = rows.step or 1, cols.step or 1
+    r0, c0 = rows.start - 1, cols.start - 1
+    block_d, block_p = d[r0:rows.stop + 1, c0:cols.stop + 1], _backproject_pixels(
+        d, K, slice(r0, rows.stop + 1), slice(c0, cols.stop + 1))
 
-        def shifted(dv: int, du: int):  # the pixels one step off the wanted ones: their depths and 3D points
-            view = (slice(1 + dv, block_d.shape[0] - 1 + dv), slice(1 + du, block_d.shape[1] - 1 + du))
-            return block_d[view], block_p[view]
-    else:
-        def shifted(dv: int, du: int):  # the pixels one step off the wanted ones: their depths and 3D points
-            r = slice(rows.start + dv, rows.stop + dv, rows.step)
-            c = slice(cols.start + du, cols.stop + du, cols.step)
-            return d[r, c], _backproject_pixels(d, K, r, c)
+    def shifted(dv: int, du: int):  # the pixels one step off the wanted ones: their depths and 3D points
+        view = (slice(1 + dv, 1 + dv + rows.stop - rows.start, step_r),
+                slice(1 + du, 1 + du + cols.stop - cols.start, step_c))
+        return block_d[view], block_p[view]
 
     (c, P), (left, P_left), (right, P_right), (up, P_up), (down, P_down) = (
         shifted(0, 0), shifted(0, -1), shifted(0, 1), shifted(-1, 0), shifted(1, 0))

@@ -403,7 +403,7 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
         if history is not None:
             history.append({"R": R_i.copy(), "t": t_i.copy(), "cost": cost_i, "n_pairs": n_pairs, "gate": gate})
         if cost_i < best[0]:
-            best = (cost_i, R_i.copy(), t_i.copy())
+            best = (cost_i, R_i, t_i)  # the iterates are copies already
     return _IcpState(k, Rk, tk, costs[-1], best, converged)
 
 
