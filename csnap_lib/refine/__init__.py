@@ -49,7 +49,15 @@ import numpy as np
 import torch
 
 from .. import geometry
-from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k, _inside_box, estimate_normals
+from .depth import (
+    _backproject_image,
+    _box_of,
+    _box_pixel_rect,
+    _check_depth_k,
+    _depth_image,
+    _inside_box,
+    estimate_normals,
+)
 from .icp import RefineResult, refine_pose
 from .icp import _exp_so3 as _exp_so3  # re-exported: the tests use refine._exp_so3
 from .shape_fit import ShapeFitResult, fit_shape, fit_shapes
@@ -219,7 +227,7 @@ def refine_detections(detections: Sequence[PosedDetection | Mapping[str, Any]], 
     searched = {int(c) for c in yaw_search_classes}
     from_refined = {int(c) for c in turn_from_refined_classes}
     refined_start = {**kwargs, "turn_from": "refined"}  # yaw_search's arguments for those classes
-    d_icp = d.astype(np.float32)  # the ICP's depth
+    d_icp = _depth_image(d.astype(np.float32), Kc, "refine_detections")  # the ICP's depth, checked once
     jobs, masks = [], []
     for i, (det, (R, t, s, P)) in enumerate(zip(detections, poses, strict=True)):
         mask = _exclusion_mask(i, inside, user_mask, d.shape)

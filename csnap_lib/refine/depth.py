@@ -10,6 +10,8 @@ its own points from the same box.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .. import geometry
@@ -33,6 +35,25 @@ def _check_depth_k(depth, K, where: str) -> tuple[np.ndarray, np.ndarray]:
     return d, K
 
 
+@dataclass(frozen=True, eq=False)
+class _DepthImage:
+    """A depth image checked once by :func:`_check_depth_k`, for the many fits of one image's detections
+    (:func:`~csnap_lib.refine.refine_detections` passes it as their ``depth``)."""
+
+    d: np.ndarray  # (H, W) float64 metres, 0 = missing
+    K: np.ndarray  # (3, 3) float64
+    has_depth: np.ndarray  # (H, W) bool: d > 0
+
+
+def _depth_image(depth, K, where: str) -> _DepthImage:
+    """``depth`` (H, W) and ``K`` (3, 3) checked (:func:`_check_depth_k`) as a :class:`_DepthImage`; a
+    :class:`_DepthImage` given as ``depth`` comes back as it is (its own ``K`` is the one used)."""
+    if isinstance(depth, _DepthImage):
+        return depth
+    d, K = _check_depth_k(depth, K, where)
+    return _DepthImage(d, K, d > 0)
+
+
 def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarray:
     """Every pixel lifted to the camera frame (H, W, 3); missing depth gives z = 0. With ``rect`` =
     ``(v0, v1, u0, u1)`` only that rectangle of the image, (v1 - v0, u1 - u0, 3)."""
@@ -43,11 +64,15 @@ def _backproject_image(depth: np.ndarray, K: np.ndarray, rect=None) -> np.ndarra
 
 def _backproject_pixels(depth: np.ndarray, K: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
     """The pixels ``depth[rows, cols]`` (slices, a step allowed) lifted to the camera frame, (h, w, 3)."""
+    return np.stack(_lifted_planes(depth, K, rows, cols), axis=-1)
+
+
+def _lifted_planes(depth: np.ndarray, K: np.ndarray, rows: slice, cols: slice):
+    """:func:`_backproject_pixels` as three (h, w) planes ``(x, y, z)``: the coordinates one at a time."""
     crop = depth[rows, cols]
-    v, u = np.mgrid[rows, cols].astype(np.float64)  # pixel coordinates, each (h, w)
-    x = (u - K[0, 2]) / K[0, 0] * crop
-    y = (v - K[1, 2]) / K[1, 1] * crop
-    return np.stack([x, y, crop], axis=-1)
+    v = np.arange(depth.shape[0], dtype=np.float64)[rows][:, None]  # pixel coordinates, (h, 1) and (1, w)
+    u = np.arange(depth.shape[1], dtype=np.float64)[cols][None, :]
+    return (u - K[0, 2]) / K[0, 0] * crop, (v - K[1, 2]) / K[1, 1] * crop, crop
 
 
 def estimate_normals(depth, K, max_rel_jump: float = 0.05) -> np.ndarray:
@@ -69,31 +94,33 @@ def _normals_at(d: np.ndarray, K: np.ndarray, rows: slice, cols: slice, max_rel_
     """:func:`estimate_normals` at the pixels ``d[rows, cols]`` (slices, a step allowed, none on the border of
     ``d`` (H, W) float64): (h, w, 3), from the 3D points of each pixel's four neighbours."""
     # lift the block of the wanted pixels grown by one pixel once; each neighbour is a shifted view of it (the
-    # same numbers as lifting every shifted set of pixels on its own, in one call instead of five)
+    # same numbers as lifting every shifted set of pixels on its own, in one call instead of five); the three
+    # coordinates are kept as separate planes, which the arithmetic below reads faster than (h, w, 3) arrays
     step_r, step_c = rows.step or 1, cols.step or 1
     r0, c0 = rows.start - 1, cols.start - 1
-    block_d, block_p = d[r0:rows.stop + 1, c0:cols.stop + 1], _backproject_pixels(
-        d, K, slice(r0, rows.stop + 1), slice(c0, cols.stop + 1))
+    block = _lifted_planes(d, K, slice(r0, rows.stop + 1), slice(c0, cols.stop + 1))  # (x, y, z), z the depth
 
-    def shifted(dv: int, du: int):  # the pixels one step off the wanted ones: their depths and 3D points
+    def shifted(dv: int, du: int):  # the (x, y, z) planes of the pixels one step off the wanted ones
         view = (slice(1 + dv, 1 + dv + rows.stop - rows.start, step_r),
                 slice(1 + du, 1 + du + cols.stop - cols.start, step_c))
-        return block_d[view], block_p[view]
+        return [plane[view] for plane in block]
 
-    (c, P), (left, P_left), (right, P_right), (up, P_up), (down, P_down) = (
-        shifted(0, 0), shifted(0, -1), shifted(0, 1), shifted(-1, 0), shifted(1, 0))
-    ok = (c > 0) & (left > 0) & (right > 0) & (up > 0) & (down > 0)
+    P, left, right, up, down = shifted(0, 0), shifted(0, -1), shifted(0, 1), shifted(-1, 0), shifted(1, 0)
+    c = P[2]
+    ok = (c > 0) & (left[2] > 0) & (right[2] > 0) & (up[2] > 0) & (down[2] > 0)
     tol = max_rel_jump * c
     for nb in (left, right, up, down):
-        ok &= np.abs(nb - c) <= tol
-    du = P_right - P_left  # along image x
-    dv = P_down - P_up  # along image y (down)
-    n = np.cross(dv, du)  # dv x du points towards the camera for a surface facing it
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+        ok &= np.abs(nb[2] - c) <= tol
+    du = [r - l for r, l in zip(right, left, strict=True)]  # along image x
+    dv = [b - a for b, a in zip(down, up, strict=True)]  # along image y (down)
+    # dv x du points towards the camera for a surface facing it
+    n = np.stack([dv[1] * du[2] - dv[2] * du[1], dv[2] * du[0] - dv[0] * du[2], dv[0] * du[1] - dv[1] * du[0]],
+                 axis=-1)
+    norm = np.sqrt(n[..., 0] * n[..., 0] + n[..., 1] * n[..., 1] + n[..., 2] * n[..., 2])[..., None]
     ok &= norm[..., 0] > 0
     n = np.where(ok[..., None], n / np.maximum(norm, 1e-30), 0.0)
     # a normal must face the camera: n . p < 0 (flip the rare ones that do not)
-    flip = np.sum(n * P, axis=-1) > 0
+    flip = n[..., 0] * P[0] + n[..., 1] * P[1] + n[..., 2] * P[2] > 0
     n[flip] *= -1
     return n
 
@@ -137,7 +164,7 @@ def _sampled_normals(d: np.ndarray, K: np.ndarray, rect, step: int) -> np.ndarra
     K_pad = K.copy()
     K_pad[0, 2] -= pu0
     K_pad[1, 2] -= pv0
-    pad, K_pad = _check_depth_k(d[pv0:pv1, pu0:pu1].astype(np.float32), K_pad, "estimate_normals")
+    pad = d[pv0:pv1, pu0:pu1].astype(np.float32).astype(np.float64)  # d is checked already (finite, metres)
     vs = np.arange(v0 - pv0, v1 - pv0, step)  # the wanted pixels in the grown rectangle
     us = np.arange(u0 - pu0, u1 - pu0, step)
     iv = np.flatnonzero((vs >= 1) & (vs <= pad.shape[0] - 2))  # those off its border (a run of them)
@@ -171,7 +198,7 @@ def _observed_points(P, R, t, s, d, K, valid, crop_margin: float, max_corr_dist:
     step = max(1, int(np.ceil(np.sqrt((v1 - v0) * (u1 - u0) / 8000.0))))  # at most ~8000 pixels, any resolution
     pts = _backproject_pixels(d, K, slice(v0, v1, step), slice(u0, u1, step))  # (h, w, 3) camera frame
     nrm = _sampled_normals(d, K, (v0, v1, u0, u1), step)
-    keep = valid[v0:v1:step, u0:u1:step] & (np.linalg.norm(nrm, axis=-1) > 0)
+    keep = valid[v0:v1:step, u0:u1:step] & np.any(nrm != 0, axis=-1)  # a normal is a unit vector or zero
     Q, N = pts[keep], nrm[keep]  # (n, 3) each
     Q_in = _inside_box(Q, R, t, centre, half)
     Q, N = Q[Q_in], N[Q_in]

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .. import geometry
-from .depth import _check_depth_k, _observed_points
+from .depth import _depth_image, _observed_points
 
 
 @dataclass(frozen=True)
@@ -56,26 +56,31 @@ def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, 
     """
     z = X[:, 2]
     vis = z > 1e-6
-    if not np.any(vis):
+    everywhere = bool(vis.all())  # the usual case: no point behind the camera, nothing to select
+    if not everywhere and not np.any(vis):
         return vis
-    uv = X[vis] @ K.T
-    uv = uv[:, :2] / uv[:, 2:3]  # (P', 2)
-    extent = np.maximum(uv.max(axis=0) - uv.min(axis=0), 1.0)
-    cell = max(np.sqrt(extent[0] * extent[1] / max(len(uv) / 8.0, 1.0)), 1.0)
-    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)  # (P', 2)
-    key = ij[:, 1] * (int(extent[0] / cell) + 2) + ij[:, 0]
+    Xv, zv = (X, z) if everywhere else (X[vis], z[vis])
+    uvw = Xv @ K.T
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]  # (P',) each: one coordinate at a time reduces faster
+    u_min, v_min = u.min(), v.min()
+    extent_u, extent_v = max(u.max() - u_min, 1.0), max(v.max() - v_min, 1.0)
+    cell = max(np.sqrt(extent_u * extent_v / max(len(u) / 8.0, 1.0)), 1.0)
+    key = (np.floor((v - v_min) / cell).astype(np.int64) * (int(extent_u / cell) + 2)
+           + np.floor((u - u_min) / cell).astype(np.int64))
     zmin = np.full(key.max() + 1, np.inf)
-    np.minimum.at(zmin, key, z[vis])
-    front = z[vis] <= zmin[key] + thickness
+    np.minimum.at(zmin, key, zv)
+    front = zv <= zmin[key] + thickness
     # occlusion by something closer in the observed depth at the point's own pixel
     h, w = depth.shape
-    px = np.round(uv).astype(np.int64)
-    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-    observed = np.zeros(len(px))
-    observed[inside] = depth[px[inside, 1], px[inside, 0]]
-    occluded = (observed > 0) & (observed < z[vis] - occl_tol)
+    pu, pv = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+    inside = (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+    observed = np.zeros(len(u))
+    observed[inside] = depth[pv[inside], pu[inside]]
+    seen = front & ~((observed > 0) & (observed < zv - occl_tol))
+    if everywhere:
+        return seen
     out = np.zeros(len(X), dtype=bool)
-    out[np.flatnonzero(vis)] = front & ~occluded
+    out[np.flatnonzero(vis)] = seen
     return out
 
 
@@ -124,6 +129,14 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
 
 
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """``geometry.svd_plus`` of one (3, 3) matrix, without its batched checks: the ICP calls it every update."""
+    U, _, Vt = np.linalg.svd(M)
+    if np.linalg.det(U @ Vt) < 0:
+        U = U * np.array([1.0, 1.0, -1.0])  # the determinant fix: U diag(1, 1, -1) V^T
+    return U @ Vt
+
+
 def _limit_rotation(R: np.ndarray, R_ref: np.ndarray, max_angle: float) -> np.ndarray:
     """``R`` turned back along the geodesic to ``R_ref`` so that it is at most ``max_angle`` (rad) away."""
     turn = R @ R_ref.T
@@ -158,7 +171,7 @@ def _model(P: np.ndarray, s: float) -> _Model:
     """The :class:`_Model` of the canonical cloud ``P`` (P, 3) at scale ``s`` (m)."""
     Nm, noise = _cloud_normals(P)
     sP = s * P
-    return _Model(P, float(s), sP, Nm, noise, cKDTree(sP))
+    return _Model(P, float(s), sP, Nm, noise, cKDTree(sP, balanced_tree=False))
 
 
 def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_tol: float) -> np.ndarray:
@@ -202,19 +215,20 @@ def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: floa
     dist, idx = dist.reshape(len(Rs), len(Qc), -1), idx.reshape(len(Rs), len(Qc), -1)  # (T, n, 2)
     truncated = float(_huber(np.array(max_corr_dist), huber))
     each = np.full((len(Rs), len(Qc)), truncated)
-    X = np.stack([model.sP @ R.T + t for R, t in zip(Rs, ts, strict=True)])  # (T, P, 3) the posed model points
-    rows = np.arange(len(Qc))
+    Nm_cols = np.ascontiguousarray(model.Nm.T)  # (3, P): one coordinate of the model normals at a time gathers faster
     for i, R in enumerate(Rs):
-        NX = model.Nm @ R.T  # (P, 3) the model normals in the camera frame
-        ok = np.isfinite(dist[i])
-        ok &= np.abs(np.einsum("nj,nkj->nk", Nc, NX[np.minimum(idx[i], len(NX) - 1)])) >= normal_cos
+        Nl = Nc @ R  # (n, 3) the observed normals in the pose's object frame: dot products are the same there
+        near = np.minimum(idx[i], len(model.sP) - 1)  # (n, 2)
+        cos = Nm_cols[0][near] * Nl[:, :1] + Nm_cols[1][near] * Nl[:, 1:2] + Nm_cols[2][near] * Nl[:, 2:]
+        ok = np.isfinite(dist[i]) & (np.abs(cos) >= normal_cos)
         first = np.argmax(ok, axis=1)
-        has = ok[rows, first]
-        j = idx[i][rows, first][has]
-        r = np.einsum("ij,ij->i", Nc[has], X[i][j] - Qc[has])
+        has = np.flatnonzero(ok[np.arange(len(Qc)), first])
+        j = idx[i][has, first[has]]
+        r = np.sum(Nl[has] * (model.sP[j] - local[i][has]), axis=1)
         each[i, has] = np.minimum(_huber(r, huber), truncated)
     free = np.zeros(len(Rs))
     if free_space_weight > 0:
+        X = np.stack([model.sP @ R.T + t for R, t in zip(Rs, ts, strict=True)])  # (T, P, 3) the posed model points
         free = free_space_weight * truncated * _floating_share(X, depth, K, free_space_tol)
     return each, free
 
@@ -237,7 +251,8 @@ def _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
     s = float(s)
     if not np.isfinite(s) or s <= 0:
         raise ValueError(f"refine_pose: s must be a positive scale in metres, got {s}")
-    d, K = _check_depth_k(depth, K, "refine_pose")
+    image = _depth_image(depth, K, "refine_pose")
+    d, K = image.d, image.K
     if max_rotation_deg is not None and not (np.isfinite(max_rotation_deg) and max_rotation_deg >= 0):
         raise ValueError(f"refine_pose: max_rotation_deg must be None or >= 0, got {max_rotation_deg}")
     for name, v in (("crop_margin", crop_margin), ("max_corr_dist", max_corr_dist), ("huber", huber)):
@@ -245,12 +260,12 @@ def _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
             raise ValueError(f"refine_pose: {name} must be positive, got {v}")
     if int(iterations) < 0:
         raise ValueError(f"refine_pose: iterations must be >= 0, got {iterations}")
-    valid = d > 0
+    valid = image.has_depth
     if exclude_mask is not None:
         ex = np.asarray(exclude_mask, dtype=bool)
         if ex.shape != d.shape:
             raise ValueError(f"refine_pose: exclude_mask shape {ex.shape} != depth shape {d.shape}")
-        valid &= ~ex
+        valid = valid & ~ex
     return P, R0, t0, s, d, K, valid
 
 
@@ -264,6 +279,7 @@ class _IcpProblem:
     K: np.ndarray  # (3, 3)
     Q: np.ndarray  # (n, 3) observed points, camera frame
     N: np.ndarray  # (n, 3) their normals
+    N_cols: np.ndarray  # (3, n) the same, one coordinate per row (faster to gather)
     tree: cKDTree  # over Q
     Qc: np.ndarray  # the fixed sample of Q that the cost uses
     Nc: np.ndarray  # its normals
@@ -287,7 +303,7 @@ def _icp_problem(model: _Model, d, K, Q, N, step, max_corr_dist: float, huber: f
     pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
     gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
     stride = max(1, len(Q) // _COST_SAMPLE)  # the cost needs a fixed sample of the observed points, not all of them
-    return _IcpProblem(model, d, K, Q, N, cKDTree(Q), Q[::stride], N[::stride], thickness, occl_tol, gate_floor,
+    return _IcpProblem(model, d, K, Q, N, np.ascontiguousarray(N.T), cKDTree(Q, balanced_tree=False), Q[::stride], N[::stride], thickness, occl_tol, gate_floor,
                        max_corr_dist, huber)
 
 
@@ -303,11 +319,13 @@ def _pairs(pb: _IcpProblem, X, NX, gate):
 
     Returns the indices into ``X`` that found a partner and the partners' indices into ``pb.Q``."""
     dist, idx = pb.tree.query(X, k=min(4, len(pb.Q)), distance_upper_bound=gate)  # (n, 4)
-    ok = np.isfinite(dist)
-    ok &= np.abs(np.einsum("nj,nkj->nk", NX, pb.N[np.minimum(idx, len(pb.Q) - 1)])) >= pb.normal_cos
+    near = np.minimum(idx, len(pb.Q) - 1)
+    Nx, Ny, Nz = pb.N_cols
+    ok = np.isfinite(dist) & (np.abs(Nx[near] * NX[:, :1] + Ny[near] * NX[:, 1:2] + Nz[near] * NX[:, 2:])
+                              >= pb.normal_cos)
     first = np.argmax(ok, axis=1)
-    has = ok[np.arange(len(X)), first]
-    return np.flatnonzero(has), idx[np.arange(len(X)), first][has]
+    has = np.flatnonzero(ok[np.arange(len(X)), first])
+    return has, idx[has, first[has]]
 
 
 def _costs(pb: _IcpProblem, Rs, ts) -> list[float]:
@@ -338,11 +356,17 @@ def _gauss_newton_step(Xi, Qi, Ni, huber: float, gate: float):
     model centre, translation), clipped to the trust region, and that centre (3,)."""
     c = Xi.mean(axis=0)
     r = np.einsum("ij,ij->i", Ni, Xi - Qi)  # (n,) point-to-plane residuals
-    wts = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-12))  # Huber IRLS weights
-    J = np.concatenate([np.cross(Xi - c, Ni), Ni], axis=1)  # (n, 6): d r / d (rotation, translation)
+    a = np.abs(r)
+    wts = np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-12))  # Huber IRLS weights
+    lever = Xi - c  # (n, 3)
+    J = np.empty((len(Xi), 6))  # d r / d (rotation, translation): the lever arm crossed with the normal, the normal
+    J[:, 0] = lever[:, 1] * Ni[:, 2] - lever[:, 2] * Ni[:, 1]
+    J[:, 1] = lever[:, 2] * Ni[:, 0] - lever[:, 0] * Ni[:, 2]
+    J[:, 2] = lever[:, 0] * Ni[:, 1] - lever[:, 1] * Ni[:, 0]
+    J[:, 3:] = Ni
     H = J.T @ (J * wts[:, None])  # (6, 6)
     g = J.T @ (wts * r)
-    lever2 = float(np.mean(np.sum((Xi - c) ** 2, axis=1)))
+    lever2 = float(np.mean(np.einsum("ij,ij->i", lever, lever)))
     # Levenberg-Marquardt damping keeps weakly observed directions (a single visible face, the axis of a
     # cylinder) still; the step is then clipped to a small trust region.
     damping = 0.05 * np.diag(np.diag(H)) + 1e-4 * wts.sum() * np.diag([lever2] * 3 + [1.0] * 3)
@@ -358,22 +382,26 @@ def _gauss_newton_step(Xi, Qi, Ni, huber: float, gate: float):
 @dataclass(frozen=True, eq=False)
 class _IcpState:
     """Where an ICP loop stands: ``k`` updates done, the last iterate ``(R, t)`` and its ``cost``, the best pose
-    seen ``best = (cost, R, t)`` and whether the updates became negligible."""
+    seen ``best = (cost, R, t)``, whether the updates became negligible, and the run's start's score
+    ``start_cost``. A run's first state has neither score yet (``best`` None): :func:`_icp_iterations` then
+    scores the start together with the updates."""
 
     k: int
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,)
     cost: float
-    best: tuple
+    best: tuple | None
     converged: bool = False
+    start_cost: float = float("nan")
 
 
 def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history) -> _IcpState:
     """The ICP loop from ``st`` for at most ``iterations`` more updates: the gate shrinking from
     ``max_corr_dist`` to ``gate_floor`` (by update number ``st.k`` onwards), each rotation kept within
     ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`. No update depends on
-    a score, so the new iterates are scored together after the loop (one :func:`_costs` call, far less
-    overhead than one per update), and the best pose seen is then found in the same order."""
+    a score, so the new iterates (and an unscored start, first) are scored together after the loop (one
+    :func:`_costs` call, far less overhead than one per pose), and the best pose seen is then found in the
+    same order."""
     Rk, tk, k, converged = st.R.copy(), st.t.copy(), st.k, st.converged
     iterates = []  # (R, t, n_pairs, gate) of each update
     for _ in range(int(iterations)):
@@ -388,23 +416,24 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
             break
         step, c = _gauss_newton_step(X[i], pb.Q[j], pb.N[j], pb.huber, gate)
         Rd = _exp_so3(step[:3])
-        Rk = geometry.svd_plus(Rd @ Rk)
+        Rk = _nearest_rotation(Rd @ Rk)
         tk = Rd @ (tk - c) + c + step[3:]
         if max_rotation_deg is not None:
             Rk = _limit_rotation(Rk, R0, np.radians(max_rotation_deg))
         k += 1
         iterates.append((Rk.copy(), tk.copy(), int(len(i)), gate))
         converged = bool(np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5)
-    if not iterates:
-        return _IcpState(k, Rk, tk, st.cost, st.best, converged)
-    costs = _costs(pb, [it[0] for it in iterates], [it[1] for it in iterates])
-    best = st.best
-    for (R_i, t_i, n_pairs, gate), cost_i in zip(iterates, costs, strict=True):
+    scored = iterates if st.best is not None else [(st.R, st.t, 0, pb.max_corr_dist)] + iterates
+    if not scored:
+        return _IcpState(k, Rk, tk, st.cost, st.best, converged, st.start_cost)
+    costs = _costs(pb, [it[0] for it in scored], [it[1] for it in scored])
+    best = st.best if st.best is not None else (costs[0], st.R, st.t)
+    for (R_i, t_i, n_pairs, gate), cost_i in zip(scored, costs, strict=True):
         if history is not None:
             history.append({"R": R_i.copy(), "t": t_i.copy(), "cost": cost_i, "n_pairs": n_pairs, "gate": gate})
         if cost_i < best[0]:
             best = (cost_i, R_i, t_i)  # the iterates are copies already
-    return _IcpState(k, Rk, tk, costs[-1], best, converged)
+    return _IcpState(k, Rk, tk, costs[-1], best, converged, costs[0] if st.best is None else st.start_cost)
 
 
 @dataclass(frozen=True, eq=False)
@@ -449,11 +478,9 @@ def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIO
     Q, N, step = observed[:3]
     pb = _icp_problem(model if model is not None else _model(P, s), d, K, Q, N, step, max_corr_dist, huber)
 
-    cost0 = _costs(pb, R0[None], t0[None])[0]
-    if history is not None:
-        history.append({"R": R0.copy(), "t": t0.copy(), "cost": cost0, "n_pairs": 0, "gate": max_corr_dist})
-    st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, cost0, (cost0, R0, t0)), iterations, max_rotation_deg, history)
-    return _chosen(pb, R0, t0, cost0, st, max_rotation_deg)
+    # the start is scored with the updates, in one call (its entry comes first in the history)
+    st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, float("nan"), None), iterations, max_rotation_deg, history)
+    return _chosen(pb, R0, t0, st.start_cost, st, max_rotation_deg)
 
 
 def _resume_fit(fit: _PoseFit, iterations: int) -> _PoseFit:

@@ -193,7 +193,7 @@ def _nearest(q: torch.Tensor, X: torch.Tensor, count: torch.Tensor, bound: float
     out = np.zeros(q_np.shape[:2], dtype=np.int64)
     for j in range(len(X_np)):
         m = int(count[j])
-        idx = cKDTree(X_np[j]).query(q_np[j, :m], distance_upper_bound=bound)[1]
+        idx = cKDTree(X_np[j], balanced_tree=False).query(q_np[j, :m], distance_upper_bound=bound)[1]
         out[j, :m] = np.where(idx < len(X_np[j]), idx, 0)  # none within the bound: the query answers P
     return torch.from_numpy(out)
 

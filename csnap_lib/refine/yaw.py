@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry
-from .depth import _check_depth_k, _observed_points
+from .depth import _depth_image, _DepthImage, _observed_points
 from .icp import (
     _COST_SAMPLE,
     ICP_ITERATIONS,
@@ -66,13 +66,14 @@ def _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight, turn_fr
                          f"{free_space_weight}")
 
 
-def _turn_scorer(model: _Model, base: RefineResult, d, Kc, exclude_mask, free_space_weight,
+def _turn_scorer(model: _Model, base: RefineResult, image: _DepthImage, exclude_mask, free_space_weight,
                  kwargs) -> _TurnScorer | None:
     """The :class:`_TurnScorer` of ``model`` around the refined pose ``base``: the observed points in the box
     widened to hold every turn (``kwargs`` are :func:`refine_pose`'s), or None with fewer than 20 of them."""
-    valid = d > 0
+    d, Kc = image.d, image.K
+    valid = image.has_depth
     if exclude_mask is not None:
-        valid &= ~np.asarray(exclude_mask, dtype=bool)
+        valid = valid & ~np.asarray(exclude_mask, dtype=bool)
     max_corr_dist = float(kwargs.get("max_corr_dist", 0.02))
     huber = float(kwargs.get("huber", 0.005))
     observed = _observed_points(model.P, base.R, base.t, model.s, d, Kc, valid,
@@ -140,14 +141,15 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     docs/experiments.md, "Yaw search" and "Rotation read up first; five yaw candidates").
     """
     _check_yaw_args(n_hypotheses, candidates, margin, free_space_weight, turn_from)
-    base_fit = _fit_pose(points_canon, R, t, s, depth, K, exclude_mask=exclude_mask, **kwargs)
+    image = _depth_image(depth, K, "yaw_search")  # checked once for every fit below
+    base_fit = _fit_pose(points_canon, R, t, s, image, image.K, exclude_mask=exclude_mask, **kwargs)
     base = _refine_result(base_fit)
     if int(n_hypotheses) == 1 or int(candidates) == 0:
         return base
     P = np.asarray(points_canon, dtype=np.float64)
     model = base_fit.pb.model if base_fit.pb is not None else _model(P, float(s))
-    d, Kc = _check_depth_k(depth, K, "yaw_search")
-    scorer = _turn_scorer(model, base, d, Kc, exclude_mask, free_space_weight, kwargs)
+    Kc = image.K
+    scorer = _turn_scorer(model, base, image, exclude_mask, free_space_weight, kwargs)
     if scorer is None:
         return base
 
@@ -170,7 +172,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     picks = [int(k) for k in order if k != 0][:int(candidates)]
     iterations = int(kwargs.pop("iterations", ICP_ITERATIONS))
     short = min(iterations, int(screen_iterations)) if screen_iterations is not None else iterations
-    fits = [_fit_pose(P, turned[k], t_in, s, d, Kc, exclude_mask=exclude_mask, model=model, iterations=short,
+    fits = [_fit_pose(P, turned[k], t_in, s, image, Kc, exclude_mask=exclude_mask, model=model, iterations=short,
                       **kwargs) for k in picks]  # the turns' ICP, their statistics left for the chosen one
     if short < iterations and fits:  # the best screened turn alone runs the remaining updates
         each, free = _turn_terms(scorer, [f.R for f in fits], [f.t for f in fits])
