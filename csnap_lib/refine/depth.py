@@ -10,6 +10,7 @@ its own points from the same box.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,27 @@ class _DepthImage:
     d: np.ndarray  # (H, W) float64 metres, 0 = missing
     K: np.ndarray  # (3, 3) float64
     has_depth: np.ndarray  # (H, W) bool: d > 0
+
+    @functools.cached_property
+    def nearest_surface(self) -> np.ndarray:
+        """(H, W): the nearest observed surface (m) at each pixel and its 8 neighbours, inf where none has depth
+        (the free-space test of the yaw search's scores reads it); computed on first use, for the whole image."""
+        return _nearest_surface(self.d)
+
+
+def _nearest_surface(d: np.ndarray) -> np.ndarray:
+    """(H, W): the smallest depth > 0 of ``d`` (H, W) at each pixel and its 8 neighbours (inf: none), exact
+    on every pixel off the border (the border's own row or column is left as inf)."""
+    surface = np.where(d > 0, d, np.inf)
+    out = np.full(d.shape, np.inf)
+    h, w = d.shape
+    if h < 3 or w < 3:
+        return out
+    inner = out[1:-1, 1:-1]
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            np.minimum(inner, surface[1 + dv:h - 1 + dv, 1 + du:w - 1 + du], out=inner)
+    return out
 
 
 def _depth_image(depth, K, where: str) -> _DepthImage:

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .. import geometry
-from .depth import _depth_image, _observed_points
+from .depth import _depth_image, _DepthImage, _nearest_surface, _observed_points
 
 
 @dataclass(frozen=True)
@@ -174,25 +174,21 @@ def _model(P: np.ndarray, s: float) -> _Model:
     return _Model(P, float(s), sP, Nm, noise, cKDTree(sP, balanced_tree=False))
 
 
-def _floating_share(X: np.ndarray, depth: np.ndarray, K: np.ndarray, free_space_tol: float) -> np.ndarray:
+def _floating_share(X: np.ndarray, depth, K: np.ndarray, free_space_tol: float) -> np.ndarray:
     """The share of the posed model points ``X`` (..., P, 3) that float in space the camera sees through: the
     nearest observed surface at their pixel and its 8 neighbours lies more than ``free_space_tol`` (m) behind
     them; one share per pose (the leading axes). The neighbours count so that a point on the model's
-    silhouette, whose pixel rounds onto the background, does not."""
+    silhouette, whose pixel rounds onto the background, does not. ``depth`` is the (H, W) depth image or a
+    checked :class:`~.depth._DepthImage`, whose map of those nearest surfaces is made once for all its poses."""
+    surface = depth.nearest_surface if isinstance(depth, _DepthImage) else _nearest_surface(depth)
     shape, X = X.shape[:-1], X.reshape(-1, 3)
     z = np.maximum(X[:, 2], 1e-6)
     u = np.round(X[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
     v = np.round(X[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
-    h, w = depth.shape
+    h, w = surface.shape
     inside = (X[:, 2] > 1e-6) & (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
-    # the nearest surface seen at the point's pixel and its 8 neighbours (missing depth: none)
-    seen = np.full(len(X), -np.inf)
-    closest = np.full(int(inside.sum()), np.inf)
-    for dv in (-1, 0, 1):
-        for du in (-1, 0, 1):
-            z_nb = depth[v[inside] + dv, u[inside] + du]
-            closest = np.minimum(closest, np.where(z_nb > 0, z_nb, np.inf))
-    seen[inside] = closest
+    seen = np.full(len(X), -np.inf)  # the nearest surface seen at the point's pixel and its 8 neighbours
+    seen[inside] = surface[v[inside], u[inside]]
     floating = np.isfinite(seen) & (seen > X[:, 2] + free_space_tol)
     return floating.reshape(shape).mean(axis=-1)
 
@@ -340,7 +336,11 @@ def _stats(pb: _IcpProblem, Rm, tm):
     X, NX = _posed(pb, Rm, tm)
     if len(X) == 0:
         return 0, float("nan")
-    i, j = _pairs(pb, X, NX, pb.max_corr_dist)
+    return _pair_stats(pb, X, *_pairs(pb, X, NX, pb.max_corr_dist))
+
+
+def _pair_stats(pb: _IcpProblem, X, i, j) -> tuple[int, float]:
+    """:func:`_stats` of the pairs ``(i, j)`` (:func:`_pairs` within max_corr_dist) of the visible points ``X``."""
     r = np.einsum("ij,ij->i", pb.N[j], X[i] - pb.Q[j])
     return int(len(i)), (float(np.sqrt(np.mean(r**2))) if r.size else float("nan"))
 
@@ -393,6 +393,7 @@ class _IcpState:
     best: tuple | None
     converged: bool = False
     start_cost: float = float("nan")
+    start_stats: tuple | None = None  # (n_inliers, rmse) of the start, from the run's first update's pairs
 
 
 def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history) -> _IcpState:
@@ -402,7 +403,7 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
     a score, so the new iterates (and an unscored start, first) are scored together after the loop (one
     :func:`_costs` call, far less overhead than one per pose), and the best pose seen is then found in the
     same order."""
-    Rk, tk, k, converged = st.R.copy(), st.t.copy(), st.k, st.converged
+    Rk, tk, k, converged, start_stats = st.R.copy(), st.t.copy(), st.k, st.converged, st.start_stats
     iterates = []  # (R, t, n_pairs, gate) of each update
     for _ in range(int(iterations)):
         if converged:
@@ -412,6 +413,8 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
         if len(X) < 6:
             break
         i, j = _pairs(pb, X, NX, gate)
+        if k == 0:  # a run's first update pairs at the full gate: the start's statistics (see _refine_result)
+            start_stats = _pair_stats(pb, X, i, j)
         if len(i) < 6:
             break
         step, c = _gauss_newton_step(X[i], pb.Q[j], pb.N[j], pb.huber, gate)
@@ -425,7 +428,7 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
         converged = bool(np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5)
     scored = iterates if st.best is not None else [(st.R, st.t, 0, pb.max_corr_dist)] + iterates
     if not scored:
-        return _IcpState(k, Rk, tk, st.cost, st.best, converged, st.start_cost)
+        return _IcpState(k, Rk, tk, st.cost, st.best, converged, st.start_cost, start_stats)
     costs = _costs(pb, [it[0] for it in scored], [it[1] for it in scored])
     best = st.best if st.best is not None else (costs[0], st.R, st.t)
     for (R_i, t_i, n_pairs, gate), cost_i in zip(scored, costs, strict=True):
@@ -433,7 +436,8 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
             history.append({"R": R_i.copy(), "t": t_i.copy(), "cost": cost_i, "n_pairs": n_pairs, "gate": gate})
         if cost_i < best[0]:
             best = (cost_i, R_i, t_i)  # the iterates are copies already
-    return _IcpState(k, Rk, tk, costs[-1], best, converged, costs[0] if st.best is None else st.start_cost)
+    return _IcpState(k, Rk, tk, costs[-1], best, converged, costs[0] if st.best is None else st.start_cost,
+                     start_stats)
 
 
 @dataclass(frozen=True, eq=False)
@@ -496,7 +500,8 @@ def _refine_result(fit: _PoseFit) -> RefineResult:
     """The :class:`RefineResult` of an ICP run: its pose, with the inlier statistics at the start and the end."""
     if fit.pb is None:
         return RefineResult(fit.R0.copy(), fit.t0.copy(), 0, float("nan"), float("nan"), False, False)
-    n0, rmse0 = _stats(fit.pb, fit.R0, fit.t0)
+    start = fit.state.start_stats if fit.state is not None else None  # the first update's pairs, if it ran
+    n0, rmse0 = start if start is not None else _stats(fit.pb, fit.R0, fit.t0)
     n_in, rmse = _stats(fit.pb, fit.R, fit.t) if fit.accepted else (n0, rmse0)
     return RefineResult(fit.R.copy(), fit.t.copy(), n_in, rmse0, rmse, fit.converged, fit.accepted)
 

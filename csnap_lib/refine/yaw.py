@@ -48,7 +48,7 @@ class _TurnScorer:
     model: _Model  # the canonical cloud, its scale, normals and tree
     Qc: np.ndarray  # (n, 3) observed points (camera frame), a fixed sample
     Nc: np.ndarray  # (n, 3) their normals
-    d: np.ndarray  # (H, W) depth (m)
+    image: _DepthImage  # the depth (m) and its nearest surfaces, for the free-space term
     K: np.ndarray  # (3, 3)
     max_corr_dist: float
     huber: float
@@ -82,7 +82,7 @@ def _turn_scorer(model: _Model, base: RefineResult, image: _DepthImage, exclude_
         return None
     Q, N = observed[:2]
     stride = max(1, len(Q) // _COST_SAMPLE)  # the same sample size as the ICP's pose score
-    return _TurnScorer(model, Q[::stride], N[::stride], d, Kc, max_corr_dist, huber, free_space_weight)
+    return _TurnScorer(model, Q[::stride], N[::stride], image, Kc, max_corr_dist, huber, free_space_weight)
 
 
 def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnScorer:
@@ -101,7 +101,7 @@ def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnS
 
 def _turn_terms(sc: _TurnScorer, Rs, ts):
     """The per-observed-point residuals (T, n) and the free-space terms (T,) of T poses (:func:`_pose_terms`)."""
-    return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.d, K=sc.K,
+    return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.image, K=sc.K,
                        free_space_weight=sc.free_space_weight)
 
 
