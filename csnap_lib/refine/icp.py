@@ -101,7 +101,8 @@ def _cloud_normals(points: np.ndarray, k: int = 12) -> tuple[np.ndarray, float]:
             return _NORMALS_CACHE[key]
     k = min(k, len(points))
     _, idx = cKDTree(points).query(points, k=k)  # (P, k)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)  # (P, k, 3)
+    nb = points[idx]  # (P, k, 3) each point's neighbourhood, centred below
+    nb = nb - nb.mean(axis=1, keepdims=True)
     cov = np.einsum("pki,pkj->pij", nb, nb) / k  # (P, 3, 3)
     vals, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     normals = np.ascontiguousarray(vecs[:, :, 0])
@@ -193,6 +194,46 @@ def _floating_share(X: np.ndarray, depth, K: np.ndarray, free_space_tol: float) 
     return floating.reshape(shape).mean(axis=-1)
 
 
+def _first_compatible(tree: cKDTree, tree_normals: np.ndarray, points: np.ndarray, normals: np.ndarray, k: int,
+                      bound: float, normal_cos: float) -> np.ndarray:
+    """For each of the points (n, 3) (normals (n, 3)) the index into ``tree``'s data of the nearest of its ``k``
+    nearest neighbours within ``bound`` whose normal (a column of ``tree_normals`` (3, N)) is compatible,
+    ``|n_p . n_q| >= normal_cos``; -1 where none is. Returns (n,) int64.
+
+    For ``k`` > 2 in two steps, with the same answer: every point's nearest neighbour first, then the ``k``
+    nearest of the points whose nearest is incompatible (about a fifth). Why: a query for 1 neighbour costs
+    about half one for 4, which pays; against one for 2 it did not (docs/experiments.md, "Refinement: the same
+    figures, fewer calls")."""
+    n_tree = tree.n
+    if min(k, n_tree) <= 2:
+        return _compatible_of(tree, tree_normals, points, normals, k, bound, normal_cos)
+    dist, idx = tree.query(points, k=1, distance_upper_bound=bound)  # (n,) each; none within the bound: inf
+    found = np.isfinite(dist)
+    near = np.minimum(idx, n_tree - 1)
+    ok = found & (np.abs(tree_normals[0][near] * normals[:, 0] + tree_normals[1][near] * normals[:, 1]
+                         + tree_normals[2][near] * normals[:, 2]) >= normal_cos)
+    j = np.where(ok, idx, -1)
+    retry = np.flatnonzero(found & ~ok)  # the nearest is incompatible: look at the next ones
+    if len(retry):
+        j[retry] = _compatible_of(tree, tree_normals, points[retry], normals[retry], k, bound, normal_cos, skip=1)
+    return j
+
+
+def _compatible_of(tree: cKDTree, tree_normals, points, normals, k: int, bound: float, normal_cos: float,
+                   skip: int = 0) -> np.ndarray:
+    """:func:`_first_compatible` in one query of ``k`` neighbours, the first ``skip`` of them left out."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    dist, idx = tree.query(points, k=min(k, tree.n), distance_upper_bound=bound)
+    dist, idx = dist.reshape(len(points), -1)[:, skip:], idx.reshape(len(points), -1)[:, skip:]
+    near = np.minimum(idx, tree.n - 1)
+    ok = np.isfinite(dist) & (np.abs(tree_normals[0][near] * normals[:, :1] + tree_normals[1][near] * normals[:, 1:2]
+                                     + tree_normals[2][near] * normals[:, 2:]) >= normal_cos)
+    first = np.argmax(ok, axis=1)
+    rows = np.arange(len(points))
+    return np.where(ok[rows, first], idx[rows, first], -1)
+
+
 def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
                 depth=None, K=None, free_space_weight: float = 0.0, free_space_tol: float = 0.02):
     """How badly each of T posed models ``R (s P) + t`` (``Rs`` (T, 3, 3), ``ts`` (T, 3)) explains the observed
@@ -205,23 +246,16 @@ def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: floa
     come from one query of the model's tree (built once): an observed point ``q`` is looked up in the object
     frame, at ``R^T (q - t)``, where its distances to the model points are the same as in the camera frame."""
     Rs, ts = np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3), np.asarray(ts, dtype=np.float64).reshape(-1, 3)
-    local = np.matmul(Qc[None] - ts[:, None, :], Rs)  # (T, n, 3) the observed points in each pose's object frame
-    dist, idx = model.tree.query(local.reshape(-1, 3), k=min(2, len(model.sP)),
-                                 distance_upper_bound=max_corr_dist)
-    dist, idx = dist.reshape(len(Rs), len(Qc), -1), idx.reshape(len(Rs), len(Qc), -1)  # (T, n, 2)
+    local = np.matmul(Qc[None] - ts[:, None, :], Rs).reshape(-1, 3)  # (T n, 3) in each pose's object frame
+    normals = np.matmul(Nc[None], Rs).reshape(-1, 3)  # (T n, 3) their normals there: dot products are the same
+    j = _first_compatible(model.tree, np.ascontiguousarray(model.Nm.T), local, normals, 2, max_corr_dist,
+                          normal_cos)
     truncated = float(_huber(np.array(max_corr_dist), huber))
-    each = np.full((len(Rs), len(Qc)), truncated)
-    Nm_cols = np.ascontiguousarray(model.Nm.T)  # (3, P): one coordinate of the model normals at a time gathers faster
-    for i, R in enumerate(Rs):
-        Nl = Nc @ R  # (n, 3) the observed normals in the pose's object frame: dot products are the same there
-        near = np.minimum(idx[i], len(model.sP) - 1)  # (n, 2)
-        cos = Nm_cols[0][near] * Nl[:, :1] + Nm_cols[1][near] * Nl[:, 1:2] + Nm_cols[2][near] * Nl[:, 2:]
-        ok = np.isfinite(dist[i]) & (np.abs(cos) >= normal_cos)
-        first = np.argmax(ok, axis=1)
-        has = np.flatnonzero(ok[np.arange(len(Qc)), first])
-        j = idx[i][has, first[has]]
-        r = np.sum(Nl[has] * (model.sP[j] - local[i][has]), axis=1)
-        each[i, has] = np.minimum(_huber(r, huber), truncated)
+    each = np.full(len(Rs) * len(Qc), truncated)
+    has = np.flatnonzero(j >= 0)
+    r = np.sum(normals[has] * (model.sP[j[has]] - local[has]), axis=1)
+    each[has] = np.minimum(_huber(r, huber), truncated)
+    each = each.reshape(len(Rs), len(Qc))
     free = np.zeros(len(Rs))
     if free_space_weight > 0:
         X = np.stack([model.sP @ R.T + t for R, t in zip(Rs, ts, strict=True)])  # (T, P, 3) the posed model points
@@ -314,14 +348,9 @@ def _pairs(pb: _IcpProblem, X, NX, gate):
     """Model -> observed pairs: the nearest of the 4 nearest observed points with a compatible normal.
 
     Returns the indices into ``X`` that found a partner and the partners' indices into ``pb.Q``."""
-    dist, idx = pb.tree.query(X, k=min(4, len(pb.Q)), distance_upper_bound=gate)  # (n, 4)
-    near = np.minimum(idx, len(pb.Q) - 1)
-    Nx, Ny, Nz = pb.N_cols
-    ok = np.isfinite(dist) & (np.abs(Nx[near] * NX[:, :1] + Ny[near] * NX[:, 1:2] + Nz[near] * NX[:, 2:])
-                              >= pb.normal_cos)
-    first = np.argmax(ok, axis=1)
-    has = np.flatnonzero(ok[np.arange(len(X)), first])
-    return has, idx[has, first[has]]
+    j = _first_compatible(pb.tree, pb.N_cols, X, NX, 4, gate, pb.normal_cos)
+    has = np.flatnonzero(j >= 0)
+    return has, j[has]
 
 
 def _costs(pb: _IcpProblem, Rs, ts) -> list[float]:
