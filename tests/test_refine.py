@@ -700,3 +700,92 @@ def test_yaw_search_leaves_out_only_points_no_turn_reaches(monkeypatch):
     every = refine.yaw_search(P, R0, t, S, depth, K)
     assert np.array_equal(fewer.R, every.R) and np.array_equal(fewer.t, every.t)
     assert fewer.yaw_turn_deg == every.yaw_turn_deg != 0.0
+
+
+# ------------------------------------------------------------------------ the same answers, fewer calls
+def test_first_compatible_in_two_steps_equals_one_query():
+    # the nearest compatible of the 4 nearest: asked of everyone at once, or of the points whose nearest fails
+    rng = np.random.default_rng(21)
+    data = rng.uniform(-0.1, 0.1, size=(800, 3))
+    data_normals = rng.normal(size=(800, 3))
+    data_normals /= np.linalg.norm(data_normals, axis=1, keepdims=True)
+    tree = cKDTree(data)
+    points = rng.uniform(-0.12, 0.12, size=(600, 3))  # some beyond the bound of every data point
+    normals = rng.normal(size=(600, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    cols = np.ascontiguousarray(data_normals.T)
+    for k in (2, 4):
+        dist, idx = tree.query(points, k=k, distance_upper_bound=0.03)
+        ok = np.isfinite(dist) & (np.abs(np.einsum("nj,nkj->nk", normals, data_normals[np.minimum(idx, 799)])) >= 0.8)
+        first = np.argmax(ok, axis=1)
+        rows = np.arange(len(points))
+        want = np.where(ok[rows, first], idx[rows, first], -1)
+        got = refine_icp._first_compatible(tree, cols, points, normals, k, 0.03, 0.8)
+        assert np.array_equal(got, want)
+        assert (got == -1).sum() > 50 and (first > 0).sum() > 20  # none found, and found past the nearest
+    assert refine_icp._first_compatible(tree, cols, points[:0], normals[:0], 4, 0.03, 0.8).shape == (0,)
+
+
+def test_free_space_share_reads_the_nearest_surface_map(scene):
+    # the map made once per image gives every pixel's nearest surface among itself and its 8 neighbours
+    _, R, t, depth, P = scene
+    d = depth.astype(float)
+    surface = refine_depth._nearest_surface(d)
+    padded = np.where(d > 0, d, np.inf)
+    for v, u in [(1, 1), (40, 70), (H - 2, W - 2), (60, 3)]:
+        assert surface[v, u] == padded[v - 1:v + 2, u - 1:u + 2].min()
+    X = np.stack([(S * P) @ (R @ G.rot_y(a)).T + t + [0.0, 0.0, -0.03] for a in (0.0, 1.0)])  # (2, P, 3)
+    image = refine_depth._depth_image(depth, K, "test")
+    share = refine_icp._floating_share(X, image, K, 0.02)
+    assert np.array_equal(share, refine_icp._floating_share(X, d, K, 0.02)) and share.max() > 0.1
+
+
+def test_start_statistics_are_those_of_the_start(scene):
+    # a run's first update pairs the start at the full gate: its statistics are the start's
+    _, R, t, depth, P = scene
+    R0, t0 = perturb(R, t, np.random.default_rng(31), deg=3.0, cm=1.0)
+    fit = refine_icp._fit_pose(P, R0, t0, S, depth, K)
+    assert fit.state.start_stats is not None
+    assert fit.state.start_stats == refine_icp._stats(fit.pb, R0, t0)
+    result = refine_icp._refine_result(fit)
+    assert (result.n_inliers, result.rmse_after) == refine_icp._stats(fit.pb, fit.R, fit.t)
+
+
+def _visible_reference(X, K, depth, thickness, occl_tol):
+    """The z-buffer of :func:`refine_icp._visible` as first written, on (P', 2) pixel arrays."""
+    z = X[:, 2]
+    vis = z > 1e-6
+    uv = X[vis] @ K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    extent = np.maximum(uv.max(axis=0) - uv.min(axis=0), 1.0)
+    cell = max(np.sqrt(extent[0] * extent[1] / max(len(uv) / 8.0, 1.0)), 1.0)
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)
+    key = ij[:, 1] * (int(extent[0] / cell) + 2) + ij[:, 0]
+    zmin = np.full(key.max() + 1, np.inf)
+    np.minimum.at(zmin, key, z[vis])
+    front = z[vis] <= zmin[key] + thickness
+    px = np.round(uv).astype(np.int64)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < depth.shape[1]) & (px[:, 1] >= 0) & (px[:, 1] < depth.shape[0])
+    observed = np.zeros(len(px))
+    observed[inside] = depth[px[inside, 1], px[inside, 0]]
+    out = np.zeros(len(X), dtype=bool)
+    out[np.flatnonzero(vis)] = front & ~((observed > 0) & (observed < z[vis] - occl_tol))
+    return out
+
+
+def test_visible_points_one_coordinate_at_a_time(scene):
+    _, R, t, depth, P = scene
+    d = depth.astype(float)
+    X = (S * P) @ R.T + t
+    behind = X.copy()
+    behind[:100, 2] = -0.1  # some points behind the camera
+    for pts in (X, behind, X + [0.3, 0.0, 0.0]):  # the last partly outside the image
+        got = refine_icp._visible(pts, K, d, 0.03, 0.06)
+        assert np.array_equal(got, _visible_reference(pts, K, d, 0.03, 0.06))
+        assert 0 < got.sum() < len(pts)
+
+
+def test_nearest_rotation_is_svd_plus():
+    rng = np.random.default_rng(41)
+    for M in [rng.normal(size=(3, 3)) for _ in range(20)] + [np.diag([1.0, 1.0, -1.0])]:
+        assert np.array_equal(refine_icp._nearest_rotation(M), G.svd_plus(M))
