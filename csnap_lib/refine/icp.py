@@ -134,7 +134,7 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     """``geometry.svd_plus`` of one (3, 3) matrix, without its batched checks: the ICP calls it every update."""
     U, _, Vt = np.linalg.svd(M)
     if np.linalg.det(U @ Vt) < 0:
-        U = U * np.array([1.0, 1.0, -1.0])  # the determinant fix: U diag(1, 1, -1) V^T
+        U[:, 2] = -U[:, 2]  # the determinant fix: U diag(1, 1, -1), the last column of U turned round
     return U @ Vt
 
 
@@ -333,8 +333,8 @@ def _icp_problem(model: _Model, d, K, Q, N, step, max_corr_dist: float, huber: f
     pixel = step * float(np.median(Q[:, 2])) / K[0, 0]  # spacing of the observed points on the object (m)
     gate_floor = min(max(2.0 * huber, 1.5 * pixel), max_corr_dist)
     stride = max(1, len(Q) // _COST_SAMPLE)  # the cost needs a fixed sample of the observed points, not all of them
-    return _IcpProblem(model, d, K, Q, N, np.ascontiguousarray(N.T), cKDTree(Q, balanced_tree=False), Q[::stride], N[::stride], thickness, occl_tol, gate_floor,
-                       max_corr_dist, huber)
+    return _IcpProblem(model, d, K, Q, N, np.ascontiguousarray(N.T), cKDTree(Q, balanced_tree=False), Q[::stride],
+                       N[::stride], thickness, occl_tol, gate_floor, max_corr_dist, huber)
 
 
 def _posed(pb: _IcpProblem, Rm, tm):
