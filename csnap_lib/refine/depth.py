@@ -47,8 +47,9 @@ class _DepthImage:
 
     @functools.cached_property
     def nearest_surface(self) -> np.ndarray:
-        """(H, W): the nearest observed surface (m) at each pixel and its 8 neighbours, inf where none has depth
-        (the free-space test of the yaw search's scores reads it); computed on first use, for the whole image."""
+        """(H, W): the nearest observed surface (m) at each pixel and its 8 neighbours (:func:`_nearest_surface`;
+        inf where none has depth, and on the image's border). The free-space test of the yaw search's scores
+        reads it; it is computed on first use, once for the whole image."""
         return _nearest_surface(self.d)
 
 
@@ -90,7 +91,8 @@ def _backproject_pixels(depth: np.ndarray, K: np.ndarray, rows: slice, cols: sli
 
 
 def _lifted_planes(depth: np.ndarray, K: np.ndarray, rows: slice, cols: slice):
-    """:func:`_backproject_pixels` as three (h, w) planes ``(x, y, z)``: the coordinates one at a time."""
+    """:func:`_backproject_pixels` as a tuple of three (h, w) arrays ``(x, y, z)``, the camera-frame coordinates
+    (m); ``z`` is the depth crop itself (a view of ``depth``)."""
     crop = depth[rows, cols]
     v = np.arange(depth.shape[0], dtype=np.float64)[rows][:, None]  # pixel coordinates, (h, 1) and (1, w)
     u = np.arange(depth.shape[1], dtype=np.float64)[cols][None, :]

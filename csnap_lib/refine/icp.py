@@ -50,7 +50,9 @@ class RefineResult:
 
 # ------------------------------------------------------------------------------------- building blocks
 def _visible(X: np.ndarray, K: np.ndarray, depth: np.ndarray, thickness: float, occl_tol: float) -> np.ndarray:
-    """Boolean (P,) of model points the camera sees: near the front of their z-buffer cell, not occluded.
+    """Boolean (P,) of the posed model points ``X`` (P, 3, camera frame, m) that the camera sees: near the front
+    of their z-buffer cell (within ``thickness`` m), and not behind the observed ``depth`` (H, W, m) at their
+    pixel by more than ``occl_tol`` m. ``K`` (3, 3) projects them.
 
     The cell size is chosen so that the projected cloud covers about P/8 cells (a few front points each).
     """
@@ -200,10 +202,11 @@ def _first_compatible(tree: cKDTree, tree_normals: np.ndarray, points: np.ndarra
     nearest neighbours within ``bound`` whose normal (a column of ``tree_normals`` (3, N)) is compatible,
     ``|n_p . n_q| >= normal_cos``; -1 where none is. Returns (n,) int64.
 
-    For ``k`` > 2 in two steps, with the same answer: every point's nearest neighbour first, then the ``k``
-    nearest of the points whose nearest is incompatible (about a fifth). Why: a query for 1 neighbour costs
-    about half one for 4, which pays; against one for 2 it did not (docs/experiments.md, "Refinement: the same
-    figures, fewer calls")."""
+    When more than 2 neighbours are asked for (and the tree holds more than 2 points), it works in two steps
+    with the same answer. Every point first gets its nearest neighbour; only the points whose nearest is
+    incompatible then ask for ``k``. Why: a query for 1 neighbour is much cheaper than one for 4, and few
+    points need the second step. Against a query for 2 it saved nothing, so ``k`` <= 2 is one query
+    (docs/experiments.md, "Refinement: the same figures, fewer calls")."""
     n_tree = tree.n
     if min(k, n_tree) <= 2:
         return _compatible_of(tree, tree_normals, points, normals, k, bound, normal_cos)
@@ -411,9 +414,10 @@ def _gauss_newton_step(Xi, Qi, Ni, huber: float, gate: float):
 @dataclass(frozen=True, eq=False)
 class _IcpState:
     """Where an ICP loop stands: ``k`` updates done, the last iterate ``(R, t)`` and its ``cost``, the best pose
-    seen ``best = (cost, R, t)``, whether the updates became negligible, and the run's start's score
-    ``start_cost``. A run's first state has neither score yet (``best`` None): :func:`_icp_iterations` then
-    scores the start together with the updates."""
+    seen ``best = (cost, R, t)``, and whether the updates became negligible. ``start_cost`` is the score of the
+    run's start and ``start_stats`` its ``(n_inliers, rmse)`` (:func:`_stats`). A run's first state has no
+    scores yet (``best`` None, ``cost`` and ``start_cost`` NaN): :func:`_icp_iterations` then scores the start
+    together with the updates."""
 
     k: int
     R: np.ndarray  # (3, 3)
@@ -431,7 +435,9 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
     ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`. No update depends on
     a score, so the new iterates (and an unscored start, first) are scored together after the loop (one
     :func:`_costs` call, far less overhead than one per pose), and the best pose seen is then found in the
-    same order."""
+    same order. ``history`` (a list or None) gets one entry per scored pose in that order, the start first.
+    A run's first update pairs the start at the full gate, so it also records the start's statistics
+    (``start_stats``)."""
     Rk, tk, k, converged, start_stats = st.R.copy(), st.t.copy(), st.k, st.converged, st.start_stats
     iterates = []  # (R, t, n_pairs, gate) of each update
     for _ in range(int(iterations)):
