@@ -166,6 +166,7 @@ class _Model:
     s: float  # metric scale (m)
     sP: np.ndarray  # (P, 3) s * P: the cloud in metres, object frame
     Nm: np.ndarray  # (P, 3) its unoriented normals (:func:`_cloud_normals`)
+    Nm_cols: np.ndarray  # (3, P) the same, one coordinate per row (faster to gather)
     noise: float  # the cloud's noise level (canonical units)
     tree: cKDTree  # over sP: any pose's nearest model points, found in the object frame
 
@@ -174,7 +175,7 @@ def _model(P: np.ndarray, s: float) -> _Model:
     """The :class:`_Model` of the canonical cloud ``P`` (P, 3) at scale ``s`` (m)."""
     Nm, noise = _cloud_normals(P)
     sP = s * P
-    return _Model(P, float(s), sP, Nm, noise, cKDTree(sP, balanced_tree=False))
+    return _Model(P, float(s), sP, Nm, np.ascontiguousarray(Nm.T), noise, cKDTree(sP, balanced_tree=False))
 
 
 def _floating_share(X: np.ndarray, depth, K: np.ndarray, free_space_tol: float) -> np.ndarray:
@@ -213,8 +214,7 @@ def _first_compatible(tree: cKDTree, tree_normals: np.ndarray, points: np.ndarra
     dist, idx = tree.query(points, k=1, distance_upper_bound=bound)  # (n,) each; none within the bound: inf
     found = np.isfinite(dist)
     near = np.minimum(idx, n_tree - 1)
-    ok = found & (np.abs(tree_normals[0][near] * normals[:, 0] + tree_normals[1][near] * normals[:, 1]
-                         + tree_normals[2][near] * normals[:, 2]) >= normal_cos)
+    ok = found & (_abs_cos(tree_normals, near[:, None], normals)[:, 0] >= normal_cos)
     j = np.where(ok, idx, -1)
     retry = np.flatnonzero(found & ~ok)  # the nearest is incompatible: look at the next ones
     if len(retry):
@@ -230,11 +230,17 @@ def _compatible_of(tree: cKDTree, tree_normals, points, normals, k: int, bound: 
     dist, idx = tree.query(points, k=min(k, tree.n), distance_upper_bound=bound)
     dist, idx = dist.reshape(len(points), -1)[:, skip:], idx.reshape(len(points), -1)[:, skip:]
     near = np.minimum(idx, tree.n - 1)
-    ok = np.isfinite(dist) & (np.abs(tree_normals[0][near] * normals[:, :1] + tree_normals[1][near] * normals[:, 1:2]
-                                     + tree_normals[2][near] * normals[:, 2:]) >= normal_cos)
+    ok = np.isfinite(dist) & (_abs_cos(tree_normals, near, normals) >= normal_cos)
     first = np.argmax(ok, axis=1)
     rows = np.arange(len(points))
     return np.where(ok[rows, first], idx[rows, first], -1)
+
+
+def _abs_cos(tree_normals: np.ndarray, near: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``|n_p . n_q|`` (n, k) of each point's normal (``normals`` (n, 3)) and those of its neighbours ``near``
+    (n, k), indices into the columns of ``tree_normals`` (3, N), gathered one coordinate at a time."""
+    return np.abs(tree_normals[0][near] * normals[:, :1] + tree_normals[1][near] * normals[:, 1:2]
+                  + tree_normals[2][near] * normals[:, 2:])
 
 
 def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: float, normal_cos: float = 0.8,
@@ -251,8 +257,7 @@ def _pose_terms(model: _Model, Rs, ts, Qc, Nc, max_corr_dist: float, huber: floa
     Rs, ts = np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3), np.asarray(ts, dtype=np.float64).reshape(-1, 3)
     local = np.matmul(Qc[None] - ts[:, None, :], Rs).reshape(-1, 3)  # (T n, 3) in each pose's object frame
     normals = np.matmul(Nc[None], Rs).reshape(-1, 3)  # (T n, 3) their normals there: dot products are the same
-    j = _first_compatible(model.tree, np.ascontiguousarray(model.Nm.T), local, normals, 2, max_corr_dist,
-                          normal_cos)
+    j = _first_compatible(model.tree, model.Nm_cols, local, normals, 2, max_corr_dist, normal_cos)
     truncated = float(_huber(np.array(max_corr_dist), huber))
     each = np.full(len(Rs) * len(Qc), truncated)
     has = np.flatnonzero(j >= 0)

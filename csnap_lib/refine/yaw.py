@@ -48,8 +48,7 @@ class _TurnScorer:
     model: _Model  # the canonical cloud, its scale, normals and tree
     Qc: np.ndarray  # (n, 3) observed points (camera frame), a fixed sample
     Nc: np.ndarray  # (n, 3) their normals
-    image: _DepthImage  # the depth (m) and its nearest surfaces, for the free-space term
-    K: np.ndarray  # (3, 3)
+    image: _DepthImage  # the depth (m), its K and its nearest surfaces, for the free-space term
     max_corr_dist: float
     huber: float
     free_space_weight: float
@@ -70,19 +69,18 @@ def _turn_scorer(model: _Model, base: RefineResult, image: _DepthImage, exclude_
                  kwargs) -> _TurnScorer | None:
     """The :class:`_TurnScorer` of ``model`` around the refined pose ``base``: the observed points in the box
     widened to hold every turn (``kwargs`` are :func:`refine_pose`'s), or None with fewer than 20 of them."""
-    d, Kc = image.d, image.K
     valid = image.has_depth
     if exclude_mask is not None:
         valid = valid & ~np.asarray(exclude_mask, dtype=bool)
     max_corr_dist = float(kwargs.get("max_corr_dist", 0.02))
     huber = float(kwargs.get("huber", 0.005))
-    observed = _observed_points(model.P, base.R, base.t, model.s, d, Kc, valid,
+    observed = _observed_points(model.P, base.R, base.t, model.s, image.d, image.K, valid,
                                 float(kwargs.get("crop_margin", 1.2)), max_corr_dist, any_yaw=True)
     if observed is None or len(observed[0]) < 20:
         return None
     Q, N = observed[:2]
     stride = max(1, len(Q) // _COST_SAMPLE)  # the same sample size as the ICP's pose score
-    return _TurnScorer(model, Q[::stride], N[::stride], image, Kc, max_corr_dist, huber, free_space_weight)
+    return _TurnScorer(model, Q[::stride], N[::stride], image, max_corr_dist, huber, free_space_weight)
 
 
 def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnScorer:
@@ -101,7 +99,7 @@ def _within_reach(sc: _TurnScorer, R_in: np.ndarray, t_in: np.ndarray) -> _TurnS
 
 def _turn_terms(sc: _TurnScorer, Rs, ts):
     """The per-observed-point residuals (T, n) and the free-space terms (T,) of T poses (:func:`_pose_terms`)."""
-    return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.image, K=sc.K,
+    return _pose_terms(sc.model, Rs, ts, sc.Qc, sc.Nc, sc.max_corr_dist, sc.huber, depth=sc.image, K=sc.image.K,
                        free_space_weight=sc.free_space_weight)
 
 
@@ -148,7 +146,6 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
         return base
     P = np.asarray(points_canon, dtype=np.float64)
     model = base_fit.pb.model if base_fit.pb is not None else _model(P, float(s))
-    Kc = image.K
     scorer = _turn_scorer(model, base, image, exclude_mask, free_space_weight, kwargs)
     if scorer is None:
         return base
@@ -172,7 +169,7 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     picks = [int(k) for k in order if k != 0][:int(candidates)]
     iterations = int(kwargs.pop("iterations", ICP_ITERATIONS))
     short = min(iterations, int(screen_iterations)) if screen_iterations is not None else iterations
-    fits = [_fit_pose(P, turned[k], t_in, s, image, Kc, exclude_mask=exclude_mask, model=model, iterations=short,
+    fits = [_fit_pose(P, turned[k], t_in, s, image, image.K, exclude_mask=exclude_mask, model=model, iterations=short,
                       **kwargs) for k in picks]  # the turns' ICP, their statistics left for the chosen one
     if short < iterations and fits:  # the best screened turn alone runs the remaining updates
         each, free = _turn_terms(scorer, [f.R for f in fits], [f.t for f in fits])
