@@ -518,6 +518,84 @@ def test_fit_shapes_in_one_batch_equal_one_at_a_time():
         refine.fit_shapes(BoxDecoder(), codes, poses[:2], depth, K)
 
 
+def _data_cost_by_autograd(b, points, rr):
+    """The shape fit's data cost (J,) written plainly in torch, for autograd: the truncated observed-to-model
+    term plus the free-space term (fit_shape's docstring)."""
+    import torch
+
+    X = points * torch.exp(rr)[:, None, None]
+    with torch.no_grad():
+        nearest = torch.cdist(b.q, X).argmin(dim=2)  # (J, n) the nearest decoded point of each observed one
+    near = (b.q - torch.gather(X, 1, nearest[..., None].expand(-1, -1, 3))).norm(dim=2)
+    cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
+    Xc = torch.einsum("jpk,jlk->jpl", X * b.st[:, None, None], b.Rt) + b.tt[:, None, :]
+    zc = Xc[..., 2].clamp_min(1e-4)
+    h, w = b.dep.shape
+    u = torch.round(b.fx * Xc[..., 0] / zc + b.cx).long()
+    v = torch.round(b.fy * Xc[..., 1] / zc + b.cy).long()
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    seen = b.dep[v.clamp(0, h - 1), u.clamp(0, w - 1)] * inside
+    ahead = torch.relu(seen - zc - b.free_space_tol) * (seen > 0)
+    return cost + b.free_space_weight * (ahead / (b.st[:, None] * b.trunc)).clamp(max=1.0).pow(2).mean(dim=1)
+
+
+def test_shape_fit_gradient_by_hand_is_autograds():
+    import torch
+
+    from csnap_lib.refine import shape_fit as sf
+
+    T_cw = camera()
+    truth = [box_on_table(T_cw, [-0.09, 0.0, 0.0], 1.13), box_on_table(T_cw, [0.09, 0.0, 0.0], 0.75)]
+    depth = raycast(T_cw, truth).astype(np.float64)
+    dec = BoxDecoder()
+    codes = np.log([[1.1, 0.9, 1.1], [0.92, 1.05, 1.08]]).astype(np.float32)
+    P0 = dec(torch.from_numpy(codes)).numpy().astype(np.float64)
+    Rs, ts, ss = [b[0] for b in truth], [b[1] for b in truth], [S, 0.95 * S]
+    obs = [sf._shape_observation(P0[j], Rs[j], ts[j], ss[j], depth, K, depth > 0, 1.1, 0.02, 600) for j in range(2)]
+    batch = sf._shape_batch(dec, torch.device("cpu"), torch.float32, obs, [0, 1], Rs, ts, ss, depth, K, 0.05, 1.0,
+                            0.01)
+    # the shapes as coded and grown by a quarter: parts of the clouds float in front of the surface seen
+    for grow in (1.0, 1.25):
+        points = torch.from_numpy((grow * P0).astype(np.float32))
+        rr = torch.tensor([0.05, -0.02])
+        cost, g_points, g_rr = sf._data_cost(batch, points, rr, grad=True)
+        p, r = points.clone().requires_grad_(True), rr.clone().requires_grad_(True)
+        ref = _data_cost_by_autograd(batch, p, r)
+        ref_points, ref_rr = torch.autograd.grad(ref.sum(), [p, r])
+        torch.testing.assert_close(cost, ref.detach(), rtol=1e-6, atol=1e-9)
+        torch.testing.assert_close(g_points, ref_points, rtol=1e-4, atol=1e-6 * float(ref_points.abs().max()))
+        torch.testing.assert_close(g_rr, ref_rr, rtol=1e-4, atol=1e-6)
+        assert float(ref_points.abs().max()) > 0 and float(g_rr.abs().max()) > 0
+        floating = cost - sf._data_cost(dataclasses.replace(batch, free_space_weight=0.0), points, rr)
+        assert float(floating.max()) > 1e-3  # some points float: the free-space term's gradient is tested too
+
+
+def test_shape_fit_runs_the_course_decoder_by_hand():
+    import torch
+
+    from csnap_lib.models.autoencoder import PointCloudAE, PointDecoder
+    from csnap_lib.refine import shape_fit as sf
+
+    torch.manual_seed(0)
+    ae = PointCloudAE(latent_dim=8, n_out_points=64).eval()
+    mlp = sf._mlp_of(ae)
+    assert mlp is not None and sf._mlp_of(ae.decoder) is not None
+    z = torch.randn(3, 8, requires_grad=True)
+    out = ae.decode(z)
+    g = torch.randn_like(out)
+    (ref,) = torch.autograd.grad(out, z, g)
+    with torch.no_grad():
+        points, hidden = mlp.forward(z)
+        assert torch.equal(points, out.detach())  # the same operations: equal to the last bit
+        assert torch.equal(mlp.input_grad(hidden, g), ref)
+
+    class Tweaked(PointDecoder):  # a subclass may compute something else: autograd then
+        pass
+
+    assert sf._mlp_of(Tweaked(8, 64)) is None and sf._mlp_of(BoxDecoder()) is None
+    assert sf._mlp_of(PointCloudAE(latent_dim=8, n_out_points=64).double()) is None
+
+
 def test_fit_shape_unit_diagonal_keeps_the_posed_cloud(scene):
     T_cw, R, t, depth, _ = scene
     wrong = np.log([1.1, 0.9, 1.1]).astype(np.float32)
@@ -647,6 +725,15 @@ def test_an_icp_run_resumed_is_the_longer_run():
     assert part.state.k == 3 and resumed.state.k == whole.state.k
     assert np.array_equal(resumed.R, whole.R) and np.array_equal(resumed.t, whole.t)
     assert not np.array_equal(part.R, whole.R)  # the three updates alone end elsewhere
+    # a run without scores holds its last iterate, and resuming it scores the whole run: the same result
+    quiet = refine_icp._fit_pose(P, R0, t0, S, depth, K, iterations=3, score=False)
+    assert len(quiet.state.unscored) == 4 and not quiet.accepted  # the start and three updates wait
+    assert np.array_equal(quiet.R, part.state.R) and np.array_equal(quiet.t, part.state.t)
+    for n, longer in ((7, whole), (0, part)):
+        done = refine_icp._resume_fit(quiet, n)
+        assert np.array_equal(done.R, longer.R) and np.array_equal(done.t, longer.t) and not done.state.unscored
+        assert done.accepted == longer.accepted and done.state.best[0] == longer.state.best[0]
+        assert done.state.start_cost == longer.state.start_cost and done.state.k == longer.state.k
 
 
 def test_screened_yaw_search_turns_round_as_the_full_one():

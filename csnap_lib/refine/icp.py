@@ -422,7 +422,8 @@ class _IcpState:
     seen ``best = (cost, R, t)``, and whether the updates became negligible. ``start_cost`` is the score of the
     run's start and ``start_stats`` its ``(n_inliers, rmse)`` (:func:`_stats`). A run's first state has no
     scores yet (``best`` None, ``cost`` and ``start_cost`` NaN): :func:`_icp_iterations` then scores the start
-    together with the updates."""
+    together with the updates. ``unscored`` holds the poses a run without scores (``score=False``) has reached,
+    its start first, for the call that scores them."""
 
     k: int
     R: np.ndarray  # (3, 3)
@@ -432,9 +433,11 @@ class _IcpState:
     converged: bool = False
     start_cost: float = float("nan")
     start_stats: tuple | None = None  # (n_inliers, rmse) of the start, from the run's first update's pairs
+    unscored: tuple = ()  # (R, t, n_pairs, gate) of each pose not scored yet, in the order reached
 
 
-def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history) -> _IcpState:
+def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rotation_deg, history,
+                    score: bool = True) -> _IcpState:
     """The ICP loop from ``st`` for at most ``iterations`` more updates: the gate shrinking from
     ``max_corr_dist`` to ``gate_floor`` (by update number ``st.k`` onwards), each rotation kept within
     ``max_rotation_deg`` of ``R0``, the run's start. Returns the new :class:`_IcpState`. No update depends on
@@ -442,9 +445,11 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
     :func:`_costs` call, far less overhead than one per pose), and the best pose seen is then found in the
     same order. ``history`` (a list or None) gets one entry per scored pose in that order, the start first.
     A run's first update pairs the start at the full gate, so it also records the start's statistics
-    (``start_stats``)."""
+    (``start_stats``). With ``score`` False nothing is scored: the poses wait in the state's ``unscored`` for a
+    later call (the scores, and so the best pose, are the same as if they had been scored at once)."""
     Rk, tk, k, converged, start_stats = st.R.copy(), st.t.copy(), st.k, st.converged, st.start_stats
-    iterates = []  # (R, t, n_pairs, gate) of each update
+    # (R, t, n_pairs, gate) of each pose to score: an unscored run's start first, then every update
+    iterates = list(st.unscored) if st.best is not None or st.unscored else [(st.R, st.t, 0, pb.max_corr_dist)]
     for _ in range(int(iterations)):
         if converged:
             break
@@ -466,12 +471,11 @@ def _icp_iterations(pb: _IcpProblem, R0, st: _IcpState, iterations: int, max_rot
         k += 1
         iterates.append((Rk.copy(), tk.copy(), int(len(i)), gate))
         converged = bool(np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-5)
-    scored = iterates if st.best is not None else [(st.R, st.t, 0, pb.max_corr_dist)] + iterates
-    if not scored:
-        return _IcpState(k, Rk, tk, st.cost, st.best, converged, st.start_cost, start_stats)
-    costs = _costs(pb, [it[0] for it in scored], [it[1] for it in scored])
-    best = st.best if st.best is not None else (costs[0], st.R, st.t)
-    for (R_i, t_i, n_pairs, gate), cost_i in zip(scored, costs, strict=True):
+    if not score or not iterates:
+        return _IcpState(k, Rk, tk, st.cost, st.best, converged, st.start_cost, start_stats, tuple(iterates))
+    costs = _costs(pb, [it[0] for it in iterates], [it[1] for it in iterates])
+    best = st.best if st.best is not None else (costs[0], iterates[0][0], iterates[0][1])
+    for (R_i, t_i, n_pairs, gate), cost_i in zip(iterates, costs, strict=True):
         if history is not None:
             history.append({"R": R_i.copy(), "t": t_i.copy(), "cost": cost_i, "n_pairs": n_pairs, "gate": gate})
         if cost_i < best[0]:
@@ -509,10 +513,13 @@ def _chosen(pb: _IcpProblem | None, R0, t0, cost0: float, st: _IcpState, max_rot
 
 def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIONS, crop_margin: float = 1.2,
               max_corr_dist: float = 0.02, huber: float = 0.005, max_rotation_deg: float | None = 2.0,
-              exclude_mask=None, history: list | None = None, model: _Model | None = None) -> _PoseFit:
+              exclude_mask=None, history: list | None = None, model: _Model | None = None,
+              score: bool = True) -> _PoseFit:
     """:func:`refine_pose` (the same arguments and defaults) up to its statistics, which :func:`_refine_result`
     adds. :func:`~.yaw.yaw_search`, which refines one cloud from several starts, passes its ``model``
-    (:func:`_model`, of ``points_canon`` at ``s``) so that it is built once."""
+    (:func:`_model`, of ``points_canon`` at ``s``) so that it is built once. With ``score`` False the run's
+    poses are not scored: the fit's ``R, t`` are its last iterate, not accepted, until :func:`_resume_fit`
+    scores them (the yaw search screens its turns so, and goes on with one of them only)."""
     P, R0, t0, s, d, K, valid = _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
                                                    max_corr_dist, huber, max_rotation_deg, exclude_mask)
     # 1. observed points in the enlarged predicted box, with normals from the depth image
@@ -523,17 +530,21 @@ def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIO
     pb = _icp_problem(model if model is not None else _model(P, s), d, K, Q, N, step, max_corr_dist, huber)
 
     # the start is scored with the updates, in one call (its entry comes first in the history)
-    st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, float("nan"), None), iterations, max_rotation_deg, history)
+    st = _icp_iterations(pb, R0, _IcpState(0, R0, t0, float("nan"), None), iterations, max_rotation_deg, history,
+                         score)
+    if not score:
+        return _PoseFit(pb, R0, t0, st.R, st.t, st.converged, False, float("nan"), st, max_rotation_deg)
     return _chosen(pb, R0, t0, st.start_cost, st, max_rotation_deg)
 
 
 def _resume_fit(fit: _PoseFit, iterations: int) -> _PoseFit:
     """``fit`` run for at most ``iterations`` more updates, as if its run had been that much longer (the gate
-    goes on shrinking, the rotation cap stays about its start). A fit without a problem comes back as it is."""
-    if fit.pb is None or fit.state is None or int(iterations) <= 0:
+    goes on shrinking, the rotation cap stays about its start), its poses scored (those of an unscored fit too).
+    A fit without a problem comes back as it is."""
+    if fit.pb is None or fit.state is None or (int(iterations) <= 0 and not fit.state.unscored):
         return fit
-    st = _icp_iterations(fit.pb, fit.R0, fit.state, iterations, fit.max_rotation_deg, None)
-    return _chosen(fit.pb, fit.R0, fit.t0, fit.cost0, st, fit.max_rotation_deg)
+    st = _icp_iterations(fit.pb, fit.R0, fit.state, max(int(iterations), 0), fit.max_rotation_deg, None)
+    return _chosen(fit.pb, fit.R0, fit.t0, st.start_cost, st, fit.max_rotation_deg)
 
 
 def _refine_result(fit: _PoseFit) -> RefineResult:

@@ -21,6 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .. import geometry
+from ..models.autoencoder import PointCloudAE, PointDecoder
 from .depth import _backproject_image, _box_of, _box_pixel_rect, _check_depth_k
 
 
@@ -97,7 +98,7 @@ def fit_shape(decoder, code, R, t, s, depth, K, *, exclude_mask=None, **params) 
     cannot see its whole object, and the network's scales are closer than that. Returns a
     :class:`ShapeFitResult` (the fitted code (L,), scale ``s`` in metres, canonical points (P, 3), whether it was
     accepted). The defaults were chosen on the validation split (see docs/experiments.md, "Shape fitted to the
-    depth" and "Fewer shape-fit steps").
+    depth", "Fewer shape-fit steps" and "Refinement: fewer scores, the shape fit by hand").
     """
     return fit_shapes(decoder, [code], [(R, t, s)], depth, K, exclude_masks=[exclude_mask], **params)[0]
 
@@ -138,6 +139,55 @@ def _decoder_device(decoder) -> tuple[torch.device, torch.dtype]:
 def _decode(fn, z: torch.Tensor, dev: torch.device, dt: torch.dtype) -> torch.Tensor:
     """Codes (B, L) float32 decoded by ``fn`` on its device: points (B, P, 3) float32 on the CPU."""
     return fn(z.to(dev, dt)).float().cpu()
+
+
+@dataclass(frozen=True, eq=False)
+class _Mlp:
+    """The course decoder's layers, run by hand: the forward pass keeps the hidden activations, and
+    :meth:`input_grad` takes a gradient back to the codes alone. Why: torch's autograd spends a good part of a
+    step's decoder time on its bookkeeping at these batch sizes; these are the same operations in the same
+    order, so the gradients are equal to the last bit (docs/experiments.md, "Refinement: fewer scores, the shape
+    fit by hand")."""
+
+    layers: tuple  # ((W (out, in), b (out,)), ...) float32, no gradient; a ReLU after every layer but the last
+    n_points: int
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, list]:
+        """Codes (J, L) -> decoded points (J, P, 3) and the hidden activations (after their ReLU)."""
+        hidden, x = [], z
+        for i, (W, b) in enumerate(self.layers):
+            x = torch.nn.functional.linear(x, W, b)
+            if i < len(self.layers) - 1:
+                x = x.relu_()
+                hidden.append(x)
+        return x.reshape(len(z), self.n_points, 3), hidden
+
+    def input_grad(self, hidden: list, g: torch.Tensor) -> torch.Tensor:
+        """The gradient (J, L) at the codes of a gradient ``g`` (J, P, 3) at the points :meth:`forward` gave
+        with these ``hidden`` activations."""
+        g = g.reshape(len(g), -1)
+        for i in range(len(self.layers) - 1, -1, -1):
+            g = g.mm(self.layers[i][0])  # through the linear layer: g W
+            if i > 0:
+                g = torch.where(hidden[i - 1] > 0, g, 0.0)  # through the ReLU before it
+        return g
+
+
+def _mlp_of(decoder) -> _Mlp | None:
+    """The :class:`_Mlp` of a course auto-encoder or decoder (:class:`PointCloudAE`, :class:`PointDecoder`,
+    exactly these classes) whose layers are Linear and ReLU in turn, in float32 on the CPU; None for anything
+    else (it is then decoded through torch's autograd)."""
+    net = decoder.decoder if type(decoder) is PointCloudAE else decoder
+    if type(net) is not PointDecoder:
+        return None
+    mods = list(net.net)
+    linear = mods[0::2]
+    if (len(mods) % 2 == 0 or not all(type(m) is torch.nn.Linear and m.bias is not None for m in linear)
+            or not all(type(m) is torch.nn.ReLU for m in mods[1::2])):
+        return None
+    if any(m.weight.device.type != "cpu" or m.weight.dtype != torch.float32 for m in linear):
+        return None
+    return _Mlp(tuple((m.weight.detach(), m.bias.detach()) for m in linear), int(net.n_points))
 
 
 @dataclass(frozen=True, eq=False)
@@ -198,27 +248,46 @@ def _nearest(q: torch.Tensor, X: torch.Tensor, count: torch.Tensor, bound: float
     return torch.from_numpy(out)
 
 
-def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor) -> torch.Tensor:
+def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor, grad: bool = False):
     """Each object's data cost (J,) at the decoded ``points`` (J, P, 3) (of the codes being fitted) and the
     log-scales ``rr`` (J,): the truncated observed-to-model term plus the free-space term (see
-    :func:`fit_shape`)."""
-    X = points * torch.exp(rr)[:, None, None]  # (J, P, 3) canonical, scaled
-    with torch.no_grad():  # the nearest decoded point of each observed one; the gradient flows through it alone
-        # a little beyond trunc: every point nearer than trunc is found whatever the rounding
+    :func:`fit_shape`). With ``grad`` it returns ``(cost, d cost / d points (J, P, 3), d cost / d rr (J,))``,
+    the derivatives written out (each observed point pulls its nearest decoded point; each floating point is
+    pushed back in depth). Why by hand: autograd's bookkeeping over these few dozen small operations cost more
+    than the arithmetic (docs/experiments.md, "Refinement: fewer scores, the shape fit by hand"); the values
+    equal autograd's up to rounding (tests/test_refine.py checks them)."""
+    with torch.no_grad():
+        e = torch.exp(rr)[:, None, None]
+        X = points * e  # (J, P, 3) canonical, scaled
+        # the nearest decoded point of each observed one; the gradient flows through it alone (a little beyond
+        # trunc: every point nearer than trunc is found whatever the rounding)
         nearest = _nearest(b.q, X, b.count, b.trunc * (1 + 1e-3))  # (J, n)
-    near = (b.q - torch.gather(X, 1, nearest[..., None].expand(-1, -1, 3))).norm(dim=2)  # (J, n)
-    cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
-    if b.free_space_weight > 0:
-        h, w = b.dep.shape
-        Xc = torch.einsum("jpk,jlk->jpl", X * b.st[:, None, None], b.Rt) + b.tt[:, None, :]  # (J, P, 3) camera frame
-        zc = Xc[..., 2].clamp_min(1e-4)
-        u = torch.round(b.fx * Xc[..., 0] / zc + b.cx).long()
-        v = torch.round(b.fy * Xc[..., 1] / zc + b.cy).long()
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        seen = b.dep[v.clamp(0, h - 1), u.clamp(0, w - 1)] * inside  # (J, P) observed depth, 0 = none
-        ahead = torch.relu(seen - zc - b.free_space_tol) * (seen > 0)  # metres in front of the observed surface
-        cost = cost + b.free_space_weight * (ahead / (b.st[:, None] * b.trunc)).clamp(max=1.0).pow(2).mean(dim=1)
-    return cost
+        gathered = nearest[..., None].expand(-1, -1, 3)
+        diff = b.q - torch.gather(X, 1, gathered)  # (J, n, 3)
+        near = diff.norm(dim=2)  # (J, n)
+        cost = (torch.clamp(near, max=b.trunc) ** 2 * b.mask).sum(dim=1) / b.count / b.trunc ** 2
+        if grad:  # d/dX of |q - X_n|^2 where not truncated: -2 (q - X_n), summed over the points that chose X_n
+            pull = diff * (((near <= b.trunc) * b.mask) * (-2.0 / b.trunc ** 2) / b.count[:, None])[..., None]
+            gX = torch.zeros_like(X).scatter_add_(1, gathered, pull)
+        if b.free_space_weight > 0:
+            h, w = b.dep.shape
+            Xc = torch.einsum("jpk,jlk->jpl", X * b.st[:, None, None], b.Rt) + b.tt[:, None, :]  # (J, P, 3) camera
+            zc = Xc[..., 2].clamp_min(1e-4)
+            u = torch.round(b.fx * Xc[..., 0] / zc + b.cx).long()
+            v = torch.round(b.fy * Xc[..., 1] / zc + b.cy).long()
+            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            seen = b.dep[v.clamp(0, h - 1), u.clamp(0, w - 1)] * inside  # (J, P) observed depth, 0 = none
+            ahead = torch.relu(seen - zc - b.free_space_tol) * (seen > 0)  # metres in front of the observed surface
+            unit = b.st[:, None] * b.trunc  # (J, 1)
+            share = (ahead / unit).clamp(max=1.0)
+            cost = cost + b.free_space_weight * share.pow(2).mean(dim=1)
+            if grad:  # d/dz of share^2 where it is not clamped: -2 share / unit (a floating point moves back)
+                dz = (share < 1.0) * (ahead > 0) * (Xc[..., 2] >= 1e-4) * share * (
+                    -2.0 * b.free_space_weight / X.shape[1]) / unit  # (J, P)
+                gX = gX + dz[..., None] * (b.st[:, None] * b.Rt[:, 2, :])[:, None, :]  # z = st (R X)_z + t_z
+    if not grad:
+        return cost
+    return cost, gX * e, (gX * X).sum(dim=(1, 2))
 
 
 class _Adam:
@@ -242,27 +311,46 @@ class _Adam:
             p.addcdiv_(m, (v.sqrt() / bc2 ** 0.5).add_(self.eps), value=-(self.lr / bc1))
 
 
+def _step_grads(b: _ShapeBatch, mlp: _Mlp | None, z, rho, zt0, norm, reg: float, fit_scale: bool):
+    """One step's data cost (J,) at the codes ``z`` (J, L) and log-scales ``rho`` (J,), and the gradients of
+    the fit's loss, the data cost plus the pull towards ``zt0``, summed over the objects (each object's gradient
+    is its own cost's: Adam scales each element by itself): ``[d/dz, d/drho]``, or ``[d/dz]`` without
+    ``fit_scale``. The data cost's derivatives are written out (:func:`_data_cost`); the decoder's are taken by
+    hand with an ``mlp`` (:class:`_Mlp`), else by autograd through ``b.fn`` (its own parameters' gradients
+    untouched)."""
+    if mlp is None:
+        with torch.enable_grad():
+            zg = z.detach().requires_grad_(True)
+            points = _decode(b.fn, zg, b.dev, b.dt)
+        data, g_points, g_rho = _data_cost(b, points.detach(), rho, grad=True)
+        g_z = torch.autograd.grad(points, zg, g_points)[0]
+    else:
+        points, hidden = mlp.forward(z)
+        data, g_points, g_rho = _data_cost(b, points, rho, grad=True)
+        g_z = mlp.input_grad(hidden, g_points)
+    g_z = g_z + (2.0 * reg / z.shape[1]) * (z - zt0) / norm[:, None]  # the pull's gradient
+    return data, ([g_z, g_rho] if fit_scale else [g_z])
+
+
 def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations: int, lr: float, reg: float,
-              fit_scale: bool, lim: float):
+              fit_scale: bool, lim: float, mlp: _Mlp | None = None):
     """``iterations`` Adam steps on the codes (from ``zt0`` (J, L)) and, with ``fit_scale``, the log-scales
     (kept within ``+-lim``). Returns ``(codes (J, L), log-scales (J,), data cost before (J,), after (J,),
-    decoded points (J, P, 3) numpy)``. One decoder call per step (the cost before is the first step's)."""
-    z = zt0.clone().requires_grad_(True)
-    rho = torch.zeros(len(zt0), requires_grad=bool(fit_scale))
+    decoded points (J, P, 3) numpy)``. One decoder call per step (the cost before is the first step's); an
+    ``mlp`` (:func:`_mlp_of`) runs the decoder by hand (:func:`_step_grads`)."""
+    z = zt0.clone()
+    rho = torch.zeros(len(zt0))
     fitted = [z, rho] if fit_scale else [z]
     opt = _Adam(fitted, lr=lr)
     before = None
-    with torch.enable_grad():
+    with torch.no_grad():
         for _ in range(int(iterations)):
-            data = _data_cost(b, _decode(b.fn, z, b.dev, b.dt), rho)
+            data, grads = _step_grads(b, mlp, z, rho, zt0, norm, reg, fit_scale)
             if before is None:  # the first step starts at the input codes and scales
-                before = data.detach()
-            # the sum: each object's gradient is its own cost's (Adam scales each element by itself)
-            loss = (data + reg * ((z - zt0) ** 2).mean(dim=1) / norm).sum()
-            opt.step(torch.autograd.grad(loss, fitted))  # the decoder's own grads untouched
+                before = data
+            opt.step(grads)
             if fit_scale:
-                with torch.no_grad():
-                    rho.clamp_(-lim, lim)
+                rho.clamp_(-lim, lim)
     with torch.no_grad():
         pts = _decode(b.fn, z, b.dev, b.dt)
         after = _data_cost(b, pts, rho)
@@ -310,7 +398,7 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     # the pull's unit: the code's mean square (at least 1e-3, so that a code near zero is not frozen by it)
     norm = torch.from_numpy(np.maximum(np.mean(z0[idx].astype(np.float64) ** 2, axis=1), 1e-3).astype(np.float32))
     lim = float(np.log1p(max_scale_change))
-    z, rho, before, after, pts = _adam_fit(batch, zt0, norm, iterations, lr, reg, fit_scale, lim)
+    z, rho, before, after, pts = _adam_fit(batch, zt0, norm, iterations, lr, reg, fit_scale, lim, _mlp_of(decoder))
     for j, b in enumerate(idx):
         bf, af = float(before[j]), float(after[j])
         if af < bf:

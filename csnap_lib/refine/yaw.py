@@ -122,10 +122,11 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     the share of model points that float in front of the observed surface), refines the ``candidates``
     best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
     one only when its score is below ``margin`` times the unturned one's. With ``screen_iterations`` each
-    candidate first gets that many ICP updates, and only the best-scoring one runs the rest of them (``None``:
-    every candidate runs them all). Why: the ranking after a few updates is the final one nearly always, and
-    the other candidates' updates cost most of the search's time (docs/experiments.md, "Screened yaw
-    candidates"). ``turn_from`` says where the turns sit: ``"predicted"`` (default) turns the predicted pose,
+    candidate first gets that many ICP updates, unscored, and only the one whose last update scores best runs
+    the rest of them and has its run scored (``None``: every candidate runs them all). Why: the ranking after a
+    few updates is the final one nearly always, and the other candidates' updates and scores cost most of the
+    search's time (docs/experiments.md, "Screened yaw candidates" and "Refinement: fewer scores, the shape fit
+    by hand"). ``turn_from`` says where the turns sit: ``"predicted"`` (default) turns the predicted pose,
     ``"refined"`` the predicted rotation at the refined pose's translation. Why: the ICP may tilt a pose that
     faces the wrong way, so the turned rotation is always the predicted one; but a laptop's predicted centre is
     often a few centimetres off, and its turns then score unfairly (:func:`refine_detections` picks the start
@@ -169,9 +170,10 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     picks = [int(k) for k in order if k != 0][:int(candidates)]
     iterations = int(kwargs.pop("iterations", ICP_ITERATIONS))
     short = min(iterations, int(screen_iterations)) if screen_iterations is not None else iterations
+    screened = short < iterations  # the screened turns' poses are not scored: they are ranked by their last iterate
     fits = [_fit_pose(P, turned[k], t_in, s, image, image.K, exclude_mask=exclude_mask, model=model, iterations=short,
-                      **kwargs) for k in picks]  # the turns' ICP, their statistics left for the chosen one
-    if short < iterations and fits:  # the best screened turn alone runs the remaining updates
+                      score=not screened, **kwargs) for k in picks]  # the turns' ICP, statistics for the chosen one
+    if screened and fits:  # the best screened turn alone runs the remaining updates (and scores its run)
         each, free = _turn_terms(scorer, [f.R for f in fits], [f.t for f in fits])
         lead = int(np.argmin([_turn_score(e, f, informative) for e, f in zip(each, free, strict=True)]))
         picks, fits = [picks[lead]], [_resume_fit(fits[lead], iterations - short)]
