@@ -357,7 +357,7 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
     return z, rho, (after if before is None else before), after, pts.numpy()
 
 
-def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 15, lr: float = 0.02,
+def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iterations: int = 10, lr: float = 0.02,
                reg: float = 0.1, trunc: float = 0.05, free_space_weight: float = 1.0, free_space_tol: float = 0.01,
                fit_scale: bool = True, max_scale_change: float = 0.2, margin: float = 1.1, floor: float = 0.02,
                max_points: int = 600, min_points: int = 30, unit_diagonal: bool = True) -> list[ShapeFitResult]:
