@@ -492,7 +492,7 @@ class _PoseFit:
     pb: _IcpProblem | None
     R0: np.ndarray  # (3, 3) start
     t0: np.ndarray  # (3,)
-    R: np.ndarray  # (3, 3) returned pose (the start unless accepted)
+    R: np.ndarray  # (3, 3) returned pose (the start unless accepted; an unscored fit's last iterate)
     t: np.ndarray  # (3,)
     converged: bool
     accepted: bool
@@ -519,7 +519,7 @@ def _fit_pose(points_canon, R, t, s, depth, K, *, iterations: int = ICP_ITERATIO
     adds. :func:`~.yaw.yaw_search`, which refines one cloud from several starts, passes its ``model``
     (:func:`_model`, of ``points_canon`` at ``s``) so that it is built once. With ``score`` False the run's
     poses are not scored: the fit's ``R, t`` are its last iterate, not accepted, until :func:`_resume_fit`
-    scores them (the yaw search screens its turns so, and goes on with one of them only)."""
+    scores them. The yaw search screens its turns this way and resumes only the best one."""
     P, R0, t0, s, d, K, valid = _check_pose_inputs(points_canon, R, t, s, depth, K, iterations, crop_margin,
                                                    max_corr_dist, huber, max_rotation_deg, exclude_mask)
     # 1. observed points in the enlarged predicted box, with normals from the depth image

@@ -143,11 +143,11 @@ def _decode(fn, z: torch.Tensor, dev: torch.device, dt: torch.dtype) -> torch.Te
 
 @dataclass(frozen=True, eq=False)
 class _Mlp:
-    """The course decoder's layers, run by hand: the forward pass keeps the hidden activations, and
-    :meth:`input_grad` takes a gradient back to the codes alone. Why: torch's autograd spends a good part of a
-    step's decoder time on its bookkeeping at these batch sizes; these are the same operations in the same
-    order, so the gradients are equal to the last bit (docs/experiments.md, "Refinement: fewer scores, the shape
-    fit by hand")."""
+    """The course decoder's layers (:class:`PointDecoder`, notebook 04), run by hand: the forward pass keeps the
+    hidden activations, and :meth:`input_grad` takes a gradient back to the codes alone. Why: torch's autograd
+    spends a good part of a step's decoder time on its bookkeeping at these batch sizes. These are the same
+    operations in the same order, so the gradients are equal to the last bit (docs/experiments.md,
+    "Refinement: fewer scores, the shape fit by hand")."""
 
     layers: tuple  # ((W (out, in), b (out,)), ...) float32, no gradient; a ReLU after every layer but the last
     n_points: int
@@ -163,8 +163,8 @@ class _Mlp:
         return x.reshape(len(z), self.n_points, 3), hidden
 
     def input_grad(self, hidden: list, g: torch.Tensor) -> torch.Tensor:
-        """The gradient (J, L) at the codes of a gradient ``g`` (J, P, 3) at the points :meth:`forward` gave
-        with these ``hidden`` activations."""
+        """Back-propagates ``g`` (J, P, 3), a gradient at the decoded points, to the codes: returns (J, L).
+        ``hidden`` must be what :meth:`forward` returned for the same codes."""
         g = g.reshape(len(g), -1)
         for i in range(len(self.layers) - 1, -1, -1):
             g = g.mm(self.layers[i][0])  # through the linear layer: g W
@@ -252,10 +252,10 @@ def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor, grad: boo
     """Each object's data cost (J,) at the decoded ``points`` (J, P, 3) (of the codes being fitted) and the
     log-scales ``rr`` (J,): the truncated observed-to-model term plus the free-space term (see
     :func:`fit_shape`). With ``grad`` it returns ``(cost, d cost / d points (J, P, 3), d cost / d rr (J,))``,
-    the derivatives written out (each observed point pulls its nearest decoded point; each floating point is
-    pushed back in depth). Why by hand: autograd's bookkeeping over these few dozen small operations cost more
-    than the arithmetic (docs/experiments.md, "Refinement: fewer scores, the shape fit by hand"); the values
-    equal autograd's up to rounding (tests/test_refine.py checks them)."""
+    the derivatives written out (each observed point pulls its nearest decoded point; each model point floating
+    in front of the observed surface is pushed back). Why by hand: autograd's bookkeeping over these few dozen
+    small operations costs more than the arithmetic (docs/experiments.md, "Refinement: fewer scores, the shape
+    fit by hand"); the values equal autograd's up to rounding (tests/test_refine.py checks them)."""
     with torch.no_grad():
         e = torch.exp(rr)[:, None, None]
         X = points * e  # (J, P, 3) canonical, scaled
@@ -281,7 +281,7 @@ def _data_cost(b: _ShapeBatch, points: torch.Tensor, rr: torch.Tensor, grad: boo
             unit = b.st[:, None] * b.trunc  # (J, 1)
             share = (ahead / unit).clamp(max=1.0)
             cost = cost + b.free_space_weight * share.pow(2).mean(dim=1)
-            if grad:  # d/dz of share^2 where it is not clamped: -2 share / unit (a floating point moves back)
+            if grad:  # d/dz of share^2 where not clamped: -2 share / unit (a floating point is pushed back)
                 dz = (share < 1.0) * (ahead > 0) * (Xc[..., 2] >= 1e-4) * share * (
                     -2.0 * b.free_space_weight / X.shape[1]) / unit  # (J, P)
                 gX = gX + dz[..., None] * (b.st[:, None] * b.Rt[:, 2, :])[:, None, :]  # z = st (R X)_z + t_z
@@ -312,12 +312,13 @@ class _Adam:
 
 
 def _step_grads(b: _ShapeBatch, mlp: _Mlp | None, z, rho, zt0, norm, reg: float, fit_scale: bool):
-    """One step's data cost (J,) at the codes ``z`` (J, L) and log-scales ``rho`` (J,), and the gradients of
-    the fit's loss, the data cost plus the pull towards ``zt0``, summed over the objects (each object's gradient
-    is its own cost's: Adam scales each element by itself): ``[d/dz, d/drho]``, or ``[d/dz]`` without
-    ``fit_scale``. The data cost's derivatives are written out (:func:`_data_cost`); the decoder's are taken by
-    hand with an ``mlp`` (:class:`_Mlp`), else by autograd through ``b.fn`` (its own parameters' gradients
-    untouched)."""
+    """One Adam step's data cost and gradients. Takes the codes ``z`` (J, L), log-scales ``rho`` (J,), the start
+    codes ``zt0`` (J, L), the pull's unit ``norm`` (J,) and its weight ``reg``. Returns ``(data cost (J,),
+    [d/dz (J, L), d/drho (J,)])``, or ``[d/dz]`` only without ``fit_scale``, of the loss: the data cost plus
+    the pull towards ``zt0``, summed over the objects (each object's gradient is its own: Adam scales each
+    element by itself). The data cost's derivatives are written out (:func:`_data_cost`). The decoder's are
+    taken by hand with an ``mlp`` (:class:`_Mlp`), else by autograd through ``b.fn`` (its own parameters'
+    gradients untouched)."""
     if mlp is None:
         with torch.enable_grad():
             zg = z.detach().requires_grad_(True)
@@ -368,7 +369,8 @@ def fit_shapes(decoder, codes, poses, depth, K, *, exclude_masks=None, iteration
     measures both; see docs/experiments.md, "Shape fitted to the depth"). Returns B :class:`ShapeFitResult` s in
     order. The gradient is taken through each observed point's nearest decoded point alone, found without
     gradient (a k-d tree per object, :func:`_nearest`): the same gradient as through the full distance matrix's
-    minimum, for a fraction of the time. With ``unit_diagonal`` an accepted fit's points are scaled to unit
+    minimum, for a fraction of the time. A course decoder in float32 on the CPU is run by hand (:func:`_mlp_of`),
+    any other through autograd. With ``unit_diagonal`` an accepted fit's points are scaled to unit
     bounding-box diagonal (the canonical convention, as ``Predictor(unit_diagonal=True)`` does) and the factor
     folded into its ``s``, so that the posed cloud stays the one fitted."""
     fn = _decoder_fn(decoder)

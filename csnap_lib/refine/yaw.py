@@ -122,16 +122,16 @@ def yaw_search(points_canon, R, t, s, depth, K, *, n_hypotheses: int = 24, candi
     the share of model points that float in front of the observed surface), refines the ``candidates``
     best-scoring turns with :func:`refine_pose` as well, and keeps the refined pose that scores best, a turned
     one only when its score is below ``margin`` times the unturned one's. With ``screen_iterations`` each
-    candidate first gets that many ICP updates, unscored, and only the one whose last update scores best runs
-    the rest of them and has its run scored (``None``: every candidate runs them all). Why: the ranking after a
-    few updates is the final one nearly always, and the other candidates' updates and scores cost most of the
-    search's time (docs/experiments.md, "Screened yaw candidates" and "Refinement: fewer scores, the shape fit
-    by hand"). ``turn_from`` says where the turns sit: ``"predicted"`` (default) turns the predicted pose,
-    ``"refined"`` the predicted rotation at the refined pose's translation. Why: the ICP may tilt a pose that
-    faces the wrong way, so the turned rotation is always the predicted one; but a laptop's predicted centre is
-    often a few centimetres off, and its turns then score unfairly (:func:`refine_detections` picks the start
-    by class; docs/experiments.md, "Laptops turned at the refined translation"). ``kwargs`` go to
-    :func:`refine_pose`
+    candidate first gets that many ICP updates without the ICP's scores. The turn score of each candidate's
+    last pose ranks them; only the best runs the rest of its updates, and its run is then scored (``None``:
+    every candidate runs them all). Why: the ranking after a few updates is the final one nearly always, and
+    the other candidates' updates and scores cost most of the search's time (docs/experiments.md, "Screened
+    yaw candidates" and "Refinement: fewer scores, the shape fit by hand"). ``turn_from`` says where the
+    turns sit: ``"predicted"`` (default) turns the predicted pose, ``"refined"`` the predicted rotation at the
+    refined pose's translation. Why: the ICP may tilt a pose that faces the wrong way, so the turned rotation
+    is always the predicted one; but a laptop's predicted centre is often a few centimetres off, and its turns
+    then score unfairly (:func:`refine_detections` picks the start by class; docs/experiments.md, "Laptops
+    turned at the refined translation"). ``kwargs`` go to :func:`refine_pose`
     (``max_rotation_deg`` then caps the ICP's turn away from each start). Only the observed points that some
     turn explains enter the comparison (the table and neighbours inside the widened box would dilute it).
     The ``margin`` below 1 keeps the true pose of a mug, whose turns explain a small image almost equally well,
