@@ -352,7 +352,6 @@ def _adam_fit(b: _ShapeBatch, zt0: torch.Tensor, norm: torch.Tensor, iterations:
             opt.step(grads)
             if fit_scale:
                 rho.clamp_(-lim, lim)
-    with torch.no_grad():
         pts = _decode(b.fn, z, b.dev, b.dt)
         after = _data_cost(b, pts, rho)
     return z, rho, (after if before is None else before), after, pts.numpy()
